@@ -1,0 +1,77 @@
+"""Reading and writing EXR files, atomically, with errors that name the file."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+
+
+class FormatError(ValueError):
+    """A file of ours is missing or malformed; the message names the file and the defect."""
+
+    def __init__(self, path, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = Path(path)
+        self.problem = problem
+
+
+def atomic_path(path: Path):
+    """A temporary name beside ``path`` (same file system, so os.replace is atomic)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_exr(path, channels: dict[str, np.ndarray], header: dict | None = None) -> None:
+    """Write channels to ``path`` through a temporary file, so a crash leaves no torn file.
+
+    Float arrays are stored as 32-bit float, integer arrays as UINT; an (H, W, 3) array
+    under the name "RGB" becomes the channels R, G, B.
+    """
+    path = Path(path)
+    out = {}
+    for name, a in channels.items():
+        a = np.asarray(a)
+        if np.issubdtype(a.dtype, np.integer) or a.dtype == bool:
+            out[name] = np.ascontiguousarray(a.astype(np.uint32))
+        else:
+            out[name] = np.ascontiguousarray(a.astype(np.float32))
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    hdr.update(header or {})
+    tmp = atomic_path(path)
+    try:
+        with OpenEXR.File(hdr, out) as f:
+            f.write(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_exr(path) -> tuple[dict[str, np.ndarray], dict]:
+    """Channels (an "RGB" entry of shape (H, W, 3) where R, G, B exist) and the header."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file is missing")
+    try:
+        with OpenEXR.File(str(path)) as f:
+            channels = {k: np.array(v.pixels) for k, v in f.channels().items()}
+            header = dict(f.header())
+    except Exception as e:  # OpenEXR raises plain Exceptions for corrupt data
+        raise FormatError(path, f"not a readable EXR file ({e})") from e
+    return channels, header
+
+
+def read_channel(path, name: str, shape: tuple | None = None) -> np.ndarray:
+    """One named channel (or "RGB"), checked for presence and shape."""
+    channels, _ = read_exr(path)
+    if name not in channels:
+        raise FormatError(path, f"has no channel {name!r} (found {', '.join(sorted(channels))})")
+    a = channels[name]
+    if shape is not None and tuple(a.shape) != tuple(shape):
+        raise FormatError(path, f"channel {name!r} has shape {a.shape}, expected {tuple(shape)}")
+    return a

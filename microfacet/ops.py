@@ -1,0 +1,119 @@
+"""The model's formulas, written once for both numpy and Dr.Jit.
+
+Every function takes an array namespace ``xp`` first: :data:`NP` for numpy (the fitter,
+the rig's reference evaluation, the tests) or the Dr.Jit namespace that
+:mod:`mitsuba_plugin` builds (the renderer). Only the operations listed on
+:class:`NumpyOps` are used, so the two stay identical by construction.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+HALF_PI = 0.5 * math.pi
+TWO_PI = 2.0 * math.pi
+INV_PI = 1.0 / math.pi
+
+#: Smallest index of refraction the Fresnel term accepts (F(1; η) → 0 as η → 1).
+ETA_MIN = 1.001
+
+
+class NumpyOps:
+    """The array operations the formulas use, with numpy."""
+
+    sqrt = staticmethod(np.sqrt)
+    atan2 = staticmethod(np.arctan2)
+    maximum = staticmethod(np.maximum)
+    minimum = staticmethod(np.minimum)
+    floor = staticmethod(np.floor)
+    power = staticmethod(np.power)
+    select = staticmethod(np.where)
+    abs = staticmethod(np.abs)
+
+    @staticmethod
+    def to_int(x):
+        return np.asarray(x).astype(np.int64)
+
+    @staticmethod
+    def clip(x, lo, hi):
+        return np.clip(x, lo, hi)
+
+
+NP = NumpyOps()
+
+
+# -- the NDF grid (method.md §3) ---------------------------------------------------------
+def polar_angles(xp, x, y, z):
+    """(θ, φ) of unit vectors, φ in [0, 2π). atan2 keeps θ accurate near the pole."""
+    theta = xp.atan2(xp.sqrt(xp.maximum(x * x + y * y, 0.0)), z)
+    phi = xp.atan2(y, x)
+    phi = xp.select(phi < 0.0, phi + TWO_PI, phi)
+    return theta, phi
+
+
+def grid_coords(xp, x, y, z, n_theta, n_phi, warp_exponent):
+    """Continuous grid coordinates (ring, azimuth) of a direction; centres are integers."""
+    theta, phi = polar_angles(xp, x, y, z)
+    u = xp.power(xp.clip(theta * (1.0 / HALF_PI), 0.0, 1.0), 1.0 / warp_exponent)
+    return u * n_theta - 0.5, phi * (n_phi / TWO_PI) - 0.5
+
+
+def bin_index(xp, x, y, z, n_theta, n_phi, warp_exponent):
+    """Flat index (ring * n_phi + azimuth) of the bin containing a direction."""
+    fu, fv = grid_coords(xp, x, y, z, n_theta, n_phi, warp_exponent)
+    i = xp.clip(xp.to_int(xp.floor(fu + 0.5)), 0, n_theta - 1)
+    j = xp.clip(xp.to_int(xp.floor(fv + 0.5)), 0, n_phi - 1)
+    return i * n_phi + j
+
+
+def bilinear_stencil(xp, fu, fv, n_theta, n_phi):
+    """Flat indices and weights of the four table entries around (fu, fv).
+
+    Clamped in the ring direction, periodic in azimuth.
+    """
+    fu = xp.clip(fu, 0.0, n_theta - 1.0)
+    i0 = xp.minimum(xp.to_int(xp.floor(fu)), n_theta - 2)
+    t = fu - i0
+    j0f = xp.floor(fv)
+    s = fv - j0f
+    j0 = xp.to_int(j0f)
+    j0 = xp.select(j0 < 0, j0 + n_phi, j0)
+    j1 = xp.select(j0 + 1 >= n_phi, j0 + 1 - n_phi, j0 + 1)
+    r0 = i0 * n_phi
+    r1 = r0 + n_phi
+    idx = (r0 + j0, r0 + j1, r1 + j0, r1 + j1)
+    w = ((1.0 - t) * (1.0 - s), (1.0 - t) * s, t * (1.0 - s), t * s)
+    return idx, w
+
+
+# -- Fresnel (method.md §2) --------------------------------------------------------------
+def fresnel_dielectric(xp, cos_theta, eta):
+    """Unpolarised Fresnel reflectance of a dielectric of real index ``eta`` ≥ 1, lit
+    from outside at angle θ (Cook and Torrance 1982, eq. 8)."""
+    c = xp.clip(cos_theta, 0.0, 1.0)
+    g = xp.sqrt(xp.maximum(eta * eta - 1.0 + c * c, 0.0))
+    a = (g - c) / (g + c)
+    b = (c * (g + c) - 1.0) / (c * (g - c) + 1.0)
+    return 0.5 * a * a * (1.0 + b * b)
+
+
+def fresnel_normalised(xp, cos_theta, eta):
+    """F̂(cos θ_d; η) = F(cos θ_d; η) / F(1; η): 1 at normal incidence (method.md §2).
+
+    η is clamped to :data:`ETA_MIN`. The rise towards grazing is largest as η → 1 and
+    vanishes as η → ∞.
+    """
+    eta = xp.maximum(eta, ETA_MIN)
+    f0 = (eta - 1.0) / (eta + 1.0)
+    return fresnel_dielectric(xp, cos_theta, eta) / (f0 * f0)
+
+
+# -- the BRDF (method.md §2) ----------------------------------------------------------
+def specular_brdf(ks, fresnel_hat, ndf, sigma_i, sigma_o):
+    """k_s F̂ D / (4 σ(i) σ(o)): the microfacet term, with G1(k) = (k·n)/σ(k) folded in."""
+    return ks * fresnel_hat * ndf / (4.0 * sigma_i * sigma_o)
+
+
+def diffuse_brdf(albedo):
+    return albedo * INV_PI
