@@ -1,0 +1,271 @@
+"""The ``tabulated_microfacet`` BSDF: method.md §2 with per-texel tabulated NDFs.
+
+    f(x, i, o) = a_d(x)/π + k_s(x) F̂(i·h; η(x)) D_x(h) / (4 σ_x(i) σ_x(o))
+
+Lookup is nearest-texel in uv (repeating), the NDF and σ tables are bilinear
+(:mod:`microfacet.ops`, shared with the numpy reference in :mod:`microfacet.brdf`).
+Sampling is a mixture of cosine-weighted diffuse and NDF sampling: a bin is drawn from
+the texel's table with probability ∝ D cos θ_h dω (binary search in a CDF) and a half
+vector uniformly in solid angle inside it, so the sampling density is exactly the
+piecewise-constant ``pdf_h = mass_b / dω_b`` that :meth:`pdf` returns.
+
+This module must be (re)imported after a variant is selected; use
+:func:`mitsuba_plugin.set_variant`.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from microfacet import ops
+from microfacet.material import Material
+from microfacet.tables import SIGMA_GRID, bin_masses, sigma_tables
+
+PLUGIN_NAME = "tabulated_microfacet"
+Flags = mi.BSDFFlags
+GLOSSY = Flags.GlossyReflection | Flags.FrontSide | Flags.Anisotropic | Flags.SpatiallyVarying
+DIFFUSE = Flags.DiffuseReflection | Flags.FrontSide | Flags.SpatiallyVarying
+
+
+class DrJitOps:
+    """:class:`microfacet.ops.NumpyOps` for Dr.Jit arrays."""
+
+    sqrt = staticmethod(dr.sqrt)
+    atan2 = staticmethod(dr.atan2)
+    maximum = staticmethod(dr.maximum)
+    minimum = staticmethod(dr.minimum)
+    floor = staticmethod(dr.floor)
+    power = staticmethod(dr.power)
+    select = staticmethod(dr.select)
+    abs = staticmethod(dr.abs)
+    clip = staticmethod(dr.clip)
+
+    @staticmethod
+    def to_int(x):
+        return mi.Int32(x)
+
+
+DR = DrJitOps()
+
+
+def _opaque_float(values) -> mi.Float:
+    a = mi.Float(np.ascontiguousarray(values, dtype=np.float32).ravel())
+    dr.make_opaque(a)
+    return a
+
+
+def _opaque_tensor(values) -> mi.TensorXf:
+    values = np.ascontiguousarray(values, dtype=np.float32)
+    t = mi.TensorXf(values.ravel(), values.shape)
+    dr.make_opaque(t)
+    return t
+
+
+class TabulatedMicrofacet(mi.BSDF):
+    """Per-texel tabulated microfacet BSDF read from a material folder."""
+
+    def __init__(self, props: mi.Properties):
+        mi.BSDF.__init__(self, props)
+        if "filename" not in props:
+            raise ValueError(f"{PLUGIN_NAME}: the 'filename' property (material folder) is required")
+        path = Path(str(mi.file_resolver().resolve(str(props["filename"]))))
+        self.filename = path
+        self.set_material(Material.load(path))
+        self.m_components = [GLOSSY, DIFFUSE]
+        self.m_flags = GLOSSY | DIFFUSE
+
+    # -- material data ----------------------------------------------------------------
+    def set_material(self, material: Material) -> None:
+        """Upload a material; same-layout materials reuse the compiled kernels."""
+        self.material = material
+        g = material.grid
+        self.grid = g
+        self.ndf = _opaque_tensor(material.ndf)
+        self.ks = _opaque_tensor(material.ks)
+        self.albedo = _opaque_tensor(material.albedo)
+        self.eta = _opaque_tensor(material.eta)
+        self.rotation = _opaque_tensor(material.rotation)
+        self.ndf_index = mi.UInt32(material.ndf_index.astype(np.uint32).ravel())
+        dr.make_opaque(self.ndf_index)
+        self.width = dr.opaque(mi.UInt32, material.width)
+        self.height = dr.opaque(mi.UInt32, material.height)
+        self.width_f = dr.opaque(mi.Float, material.width)
+        self.height_f = dr.opaque(mi.Float, material.height)
+        self.bin_solid_angle = _opaque_float(g.solid_angles)
+        self.ring_cos = _opaque_float(np.cos(g.theta_edges))
+        self._update_tables()
+        self._update_mixture()
+
+    def _update_tables(self) -> None:
+        """σ tables and the sampling CDF, derived from the NDF tables (method.md §3)."""
+        ndf = np.asarray(self.ndf.numpy(), dtype=np.float64)
+        self.sigma = _opaque_float(sigma_tables(self.grid, ndf, SIGMA_GRID))
+        pmf = bin_masses(self.grid, ndf)
+        cdf = np.cumsum(pmf, axis=1)
+        cdf[:, -1] = 1.0
+        self.pmf = _opaque_float(pmf)
+        self.cdf = _opaque_float(cdf)
+
+    def _update_mixture(self) -> None:
+        """Per-texel probability of sampling the specular lobe, from k_s and albedo."""
+        lum = np.array([0.2126, 0.7152, 0.0722])
+        s = np.asarray(self.ks.numpy()) @ lum
+        d = np.asarray(self.albedo.numpy()) @ lum
+        w = np.where(s + d > 0, s / np.maximum(s + d, 1e-12), 1.0)
+        self.spec_weight = _opaque_float(w)
+
+    # -- lookups ------------------------------------------------------------------------
+    def _texel(self, uv: mi.Point2f) -> mi.UInt32:
+        """Nearest texel of uv, repeating outside [0, 1)²."""
+        u = uv.x - dr.floor(uv.x)
+        v = uv.y - dr.floor(uv.y)
+        col = dr.minimum(mi.UInt32(u * self.width_f), self.width - 1)
+        row = dr.minimum(mi.UInt32(v * self.height_f), self.height - 1)
+        return row * self.width + col
+
+    def _lookup(self, table, grid, table_index, v: mi.Vector3f, active) -> mi.Float:
+        """Bilinear value of table ``table_index`` at direction v (canonical frame)."""
+        fu, fv = ops.grid_coords(DR, v.x, v.y, v.z, grid.n_theta, grid.n_phi, grid.warp_exponent)
+        idx, w = ops.bilinear_stencil(DR, fu, fv, grid.n_theta, grid.n_phi)
+        base = table_index * grid.size
+        return sum(wk * dr.gather(mi.Float, table, base + mi.UInt32(ik), active)
+                   for ik, wk in zip(idx, w))
+
+    def _texel_params(self, si, active):
+        t = self._texel(si.uv)
+        s, c = dr.sincos(dr.gather(mi.Float, self.rotation.array, t, active))
+        return dict(
+            index=dr.gather(mi.UInt32, self.ndf_index, t, active),
+            cos_rot=c, sin_rot=s,
+            ks=dr.gather(mi.Color3f, self.ks.array, t, active),
+            albedo=dr.gather(mi.Color3f, self.albedo.array, t, active),
+            eta=dr.gather(mi.Float, self.eta.array, t, active),
+            spec_weight=dr.gather(mi.Float, self.spec_weight, t, active))
+
+    @staticmethod
+    def _to_canonical(p, v):
+        """R_z(−angle) v: from the shading frame into the table's frame."""
+        c, s = p["cos_rot"], p["sin_rot"]
+        return mi.Vector3f(c * v.x + s * v.y, c * v.y - s * v.x, v.z)
+
+    @staticmethod
+    def _from_canonical(p, v):
+        c, s = p["cos_rot"], p["sin_rot"]
+        return mi.Vector3f(c * v.x - s * v.y, s * v.x + c * v.y, v.z)
+
+    def _lobe_weight(self, ctx, p):
+        has_spec = ctx.is_enabled(Flags.GlossyReflection, 0)
+        has_diff = ctx.is_enabled(Flags.DiffuseReflection, 1)
+        if has_spec and has_diff:
+            return p["spec_weight"], True, True
+        return mi.Float(1.0 if has_spec else 0.0), has_spec, has_diff
+
+    # -- the BSDF interface --------------------------------------------------------------
+    def _eval_and_pdf(self, ctx, si, wo, active):
+        wi = si.wi
+        cos_i, cos_o = mi.Frame3f.cos_theta(wi), mi.Frame3f.cos_theta(wo)
+        active = active & (cos_i > 0) & (cos_o > 0)
+        p = self._texel_params(si, active)
+        w_spec, has_spec, has_diff = self._lobe_weight(ctx, p)
+
+        h = dr.normalize(wi + wo)
+        hc = self._to_canonical(p, h)
+        ndf = self._lookup(self.ndf.array, self.grid, p["index"], hc, active)
+        sig_i = self._lookup(self.sigma, SIGMA_GRID, p["index"], self._to_canonical(p, wi), active)
+        sig_o = self._lookup(self.sigma, SIGMA_GRID, p["index"], self._to_canonical(p, wo), active)
+        fresnel = ops.fresnel_normalised(DR, dr.dot(wi, h), p["eta"])
+
+        value = mi.Color3f(0.0)
+        if has_spec:
+            value += p["ks"] * ops.specular_brdf(1.0, fresnel, ndf, sig_i, sig_o)
+        if has_diff:
+            value += ops.diffuse_brdf(p["albedo"])
+        value *= cos_o
+
+        g = self.grid
+        b = mi.UInt32(ops.bin_index(DR, hc.x, hc.y, hc.z, g.n_theta, g.n_phi, g.warp_exponent))
+        pdf_h = (dr.gather(mi.Float, self.pmf, p["index"] * g.size + b, active)
+                 / dr.gather(mi.Float, self.bin_solid_angle, b, active))
+        pdf_spec = pdf_h / (4.0 * dr.abs(dr.dot(wo, h)))
+        pdf = w_spec * pdf_spec + (1.0 - w_spec) * mi.warp.square_to_cosine_hemisphere_pdf(wo)
+        return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
+
+    def eval(self, ctx, si, wo, active=True):
+        return self._eval_and_pdf(ctx, si, wo, active)[0]
+
+    def pdf(self, ctx, si, wo, active=True):
+        return self._eval_and_pdf(ctx, si, wo, active)[1]
+
+    def eval_pdf(self, ctx, si, wo, active=True):
+        return self._eval_and_pdf(ctx, si, wo, active)
+
+    def _sample_half_vector(self, p, u, sample2, active):
+        """A bin by the texel's CDF, then a direction uniform in solid angle inside it."""
+        g = self.grid
+        base = p["index"] * g.size
+        b = dr.binary_search(0, g.size - 1,
+                             lambda k: dr.gather(mi.Float, self.cdf, base + k, active) <= u)
+        ring = b // g.n_phi
+        col = b - ring * g.n_phi
+        cos_t = dr.lerp(dr.gather(mi.Float, self.ring_cos, ring, active),
+                        dr.gather(mi.Float, self.ring_cos, ring + 1, active), sample2.x)
+        sin_t = dr.safe_sqrt(1.0 - cos_t * cos_t)
+        sin_p, cos_p = dr.sincos((mi.Float(col) + sample2.y) * (2.0 * math.pi / g.n_phi))
+        return self._from_canonical(p, mi.Vector3f(sin_t * cos_p, sin_t * sin_p, cos_t))
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        bs = dr.zeros(mi.BSDFSample3f)
+        active = active & (mi.Frame3f.cos_theta(si.wi) > 0)
+        p = self._texel_params(si, active)
+        w_spec, has_spec, has_diff = self._lobe_weight(ctx, p)
+        if not (has_spec or has_diff):
+            return bs, mi.Color3f(0.0)
+
+        pick_spec = sample1 < w_spec
+        u = dr.select(pick_spec, sample1 / dr.maximum(w_spec, 1e-12),
+                      (sample1 - w_spec) / dr.maximum(1.0 - w_spec, 1e-12))
+        h = self._sample_half_vector(p, dr.minimum(u, 0.99999994), sample2, active & pick_spec)
+        wo = dr.select(pick_spec, mi.reflect(si.wi, h),
+                       mi.warp.square_to_cosine_hemisphere(sample2))
+
+        value, pdf = self._eval_and_pdf(ctx, si, wo, active)
+        active &= pdf > 0
+        bs.wo = wo
+        bs.pdf = pdf
+        bs.eta = 1.0
+        bs.sampled_component = dr.select(pick_spec, mi.UInt32(0), mi.UInt32(1))
+        bs.sampled_type = dr.select(pick_spec, mi.UInt32(+Flags.GlossyReflection),
+                                    mi.UInt32(+Flags.DiffuseReflection))
+        return bs, dr.select(active, value / pdf, 0.0)
+
+    # -- parameters ---------------------------------------------------------------------
+    def traverse(self, callback):
+        nd = +mi.ParamFlags.NonDifferentiable
+        callback.put("ndf", self.ndf, nd)
+        callback.put("ks", self.ks, nd)
+        callback.put("albedo", self.albedo, nd)
+        callback.put("eta", self.eta, nd)
+        callback.put("rotation", self.rotation, nd)
+        callback.put("ndf_index", self.ndf_index, nd)
+
+    def parameters_changed(self, keys=[]):
+        if not keys or "ndf" in keys:
+            self._update_tables()
+        if not keys or "ks" in keys or "albedo" in keys:
+            self._update_mixture()
+        for a in (self.ndf, self.ks, self.albedo, self.eta, self.rotation, self.ndf_index):
+            dr.make_opaque(a)
+
+    def to_string(self):
+        m = self.material
+        return (f"TabulatedMicrofacet[\n  filename = \"{self.filename}\",\n"
+                f"  texels = {m.width} x {m.height},\n  ndf_tables = {m.n_ndfs} of "
+                f"{m.grid.n_theta} x {m.grid.n_phi} (warp exponent {m.grid.warp_exponent})\n]")
+
+
+def register() -> None:
+    mi.register_bsdf(PLUGIN_NAME, lambda props: TabulatedMicrofacet(props))

@@ -1,0 +1,45 @@
+"""Importance sampling of tabulated_microfacet: Mitsuba's own chi-square harness."""
+import mitsuba as mi
+import pytest
+from mitsuba import chi2
+
+from microfacet.procedural import tabulate_material
+from plugin_util import direction, mixed_material, save, texel_uv
+
+CASES = [  # ndf, alpha_u, alpha_v, rotation (deg), albedo, theta_i (deg)
+    ("ggx", 0.05, 0.05, 0, 0.0, 0),
+    ("ggx", 0.1, 0.1, 0, 0.0, 45),
+    ("ggx", 0.8, 0.8, 0, 0.0, 80),
+    ("ggx", 0.1, 0.4, 0, 0.0, 30),
+    ("ggx", 0.6, 0.15, 37, 0.3, 60),
+    ("beckmann", 0.3, 0.1, 0, 0.0, 70),
+    ("satin2", 0.1, 0.3, 0, 0.0, 20),
+    ("satin2", 0.15, 0.35, 110, 0.2, 65),
+    ("velvet", 0.4, 0.4, 0, 0.0, 50),
+    ("velvet", 0.3, 0.6, 15, 0.0, 80),
+]
+
+
+def run_chi2(folder, wi, uv=(0.5, 0.5), sharp=False):
+    # Sharp lobes need finer cells for the harness to integrate the pdf accurately.
+    res, ires = (128, 16) if sharp else (64, 16)
+    xml = f'<string name="filename" value="{folder}"/>'
+    sample_func, pdf_func = chi2.BSDFAdapter("tabulated_microfacet", xml, wi=wi, uv=list(uv))
+    test = chi2.ChiSquareTest(domain=chi2.SphericalDomain(), sample_func=sample_func,
+                              pdf_func=pdf_func, sample_dim=3, sample_count=400_000,
+                              res=res, ires=ires)
+    assert test.run(), test.messages
+
+
+@pytest.mark.parametrize("ndf,au,av,rot,albedo,theta_i", CASES,
+                         ids=[f"{c[0]}-{c[1]}-{c[2]}-rot{c[3]}-kd{c[4]}-th{c[5]}" for c in CASES])
+def test_chi2_analytic_tables(tmp_path, ndf, au, av, rot, albedo, theta_i):
+    folder = save(tabulate_material(ndf, au, av, rotation_deg=rot, eta=1.5, ks=0.5,
+                                    albedo=(albedo,) * 3), tmp_path / "m")
+    run_chi2(folder, direction(theta_i, 20.0), sharp=min(au, av) <= 0.1)
+
+
+@pytest.mark.parametrize("row,col,theta_i", [(0, 1, 40), (0, 2, 75), (1, 0, 10), (1, 1, 55)])
+def test_chi2_spatially_varying_texels(tmp_path, row, col, theta_i):
+    folder = mixed_material(tmp_path / "m")
+    run_chi2(folder, direction(theta_i, 140.0), uv=texel_uv(folder, row, col))
