@@ -71,7 +71,7 @@ class Ward(mi.BSDF):
         col = dr.minimum(mi.UInt32(u * self.width_f), self.width - 1)
         row = dr.minimum(mi.UInt32(v * self.height_f), self.height - 1)
         t = row * self.width + col
-        c, s = dr.sincos(dr.gather(mi.Float, self.angle, t, active))
+        s, c = dr.sincos(dr.gather(mi.Float, self.angle, t, active))
         return dict(cos_rot=c, sin_rot=s,
                     au=dr.gather(mi.Float, self.alpha_u, t, active),
                     av=dr.gather(mi.Float, self.alpha_v, t, active),
