@@ -65,7 +65,7 @@ class NDFGrid:
         return HALF_PI * np.power(u, self.warp_exponent)
 
     def u_of_theta(self, theta):
-        return np.power(np.clip(theta, 0.0, HALF_PI) / HALF_PI, 1.0 / self.warp_exponent)
+        return ops.warp_inverse(ops.NP, np.clip(theta, 0.0, HALF_PI) / HALF_PI, self.warp_exponent)
 
     @cached_property
     def theta_edges(self) -> np.ndarray:

@@ -55,8 +55,17 @@ def polar_angles(xp, x, y, z):
 def grid_coords(xp, x, y, z, n_theta, n_phi, warp_exponent):
     """Continuous grid coordinates (ring, azimuth) of a direction; centres are integers."""
     theta, phi = polar_angles(xp, x, y, z)
-    u = xp.power(xp.clip(theta * (1.0 / HALF_PI), 0.0, 1.0), 1.0 / warp_exponent)
+    u = warp_inverse(xp, xp.clip(theta * (1.0 / HALF_PI), 0.0, 1.0), warp_exponent)
     return u * n_theta - 0.5, phi * (n_phi / TWO_PI) - 0.5
+
+
+def warp_inverse(xp, t, warp_exponent):
+    """u = t^(1/p) for t = θ/(π/2); the common exponents avoid a pow in the renderer."""
+    if warp_exponent == 1.0:
+        return t
+    if warp_exponent == 2.0:
+        return xp.sqrt(t)
+    return xp.power(t, 1.0 / warp_exponent)
 
 
 def bin_index(xp, x, y, z, n_theta, n_phi, warp_exponent):
