@@ -8,9 +8,15 @@ STAMP  := $(VENV)/.installed
 .PHONY: setup demo test bench clean
 
 setup: $(STAMP)
-	@$(PY) -m mitsuba_plugin.llvm --ensure >/dev/null
+	@$(PY) mitsuba_plugin/llvm.py --ensure >/dev/null
 
 $(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 10)' 2>/dev/null || \
+		{ echo "error: $(PYTHON) must be Python 3.10 or newer"; exit 1; }
+	@$(PYTHON) -c 'import ensurepip, venv' 2>/dev/null || { \
+		[ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+		apt-get install -y -q python3-venv python3-pip; } || \
+		{ echo "error: $(PYTHON) cannot create virtual environments; install python3-venv"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'

@@ -1,7 +1,7 @@
 """Finding a shared libLLVM that Dr.Jit 1.5 accepts, for Mitsuba's ``llvm_*`` variants.
 
 Dr.Jit refuses LLVM 14 and LLVM 15 crashes on AVX-512 ("Cannot select ... fminimum");
-Debian's libllvm19 works. ``python -m mitsuba_plugin.llvm --ensure`` installs it with
+Debian's libllvm19 works. ``python mitsuba_plugin/llvm.py --ensure`` (run as a script, so nothing imports Dr.Jit first) installs it with
 apt-get when no good one is present (as root), or stops with a message saying what to
 install. Importing :mod:`mitsuba_plugin` sets ``DRJIT_LIBLLVM_PATH`` from
 :func:`find_libllvm` when the user has not set it.
