@@ -38,7 +38,8 @@ def best_time(scene, spp, repeats):
 
 def material_bytes(bsdf) -> int:
     arrays = [bsdf.ndf.array, bsdf.ks.array, bsdf.albedo.array, bsdf.eta.array,
-              bsdf.rotation.array, bsdf.ndf_index, bsdf.sigma, bsdf.pmf, bsdf.cdf, bsdf.spec_weight]
+              bsdf.rotation.array, bsdf.ndf_index, bsdf.sigma, bsdf.pmf, bsdf.alias_prob,
+              bsdf.alias_index, bsdf.spec_weight]
     return sum(4 * dr.width(a) for a in arrays)
 
 

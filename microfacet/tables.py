@@ -36,3 +36,46 @@ def bin_masses(grid: NDFGrid, tables) -> np.ndarray:
     if np.any(total <= 0):
         raise ValueError("an NDF table is zero everywhere")
     return m / total
+
+
+def alias_tables(pmf) -> tuple[np.ndarray, np.ndarray]:
+    """Walker's alias tables (Vose 1991) for discrete distributions, one per row.
+
+    Returns (prob, alias), each (K, n): draw j uniformly, keep j with probability
+    prob[j], else take alias[j]. That samples ``pmf`` exactly with two lookups, where a
+    CDF needs a binary search. Vectorised over the K rows: each step of the loop pairs
+    one under-full and one over-full bin in every row that still has both.
+    """
+    pmf = np.asarray(pmf, dtype=np.float64)
+    k, n = pmf.shape
+    p = pmf * (n / pmf.sum(axis=1, keepdims=True))
+    prob = np.ones((k, n))
+    alias = np.tile(np.arange(n), (k, 1))
+    rows = np.arange(k)
+    # stacks of under-full (p < 1) and over-full bins per row; the sentinel n sorts last
+    idx = np.arange(n)
+    small_stack = np.sort(np.where(p < 1.0, idx, n), axis=1)
+    large_stack = np.sort(np.where(p >= 1.0, idx, n), axis=1)
+    n_small = (p < 1.0).sum(axis=1)
+    n_large = n - n_small
+    while True:
+        act = (n_small > 0) & (n_large > 0)
+        if not act.any():
+            break
+        r = rows[act]
+        n_small[r] -= 1
+        n_large[r] -= 1
+        s = small_stack[r, n_small[r]]
+        g = large_stack[r, n_large[r]]
+        prob[r, s] = p[r, s]
+        alias[r, s] = g
+        p[r, g] += p[r, s] - 1.0
+        to_small = p[r, g] < 1.0
+        rs, gs = r[to_small], g[to_small]
+        small_stack[rs, n_small[rs]] = gs
+        n_small[rs] += 1
+        rl, gl = r[~to_small], g[~to_small]
+        large_stack[rl, n_large[rl]] = gl
+        n_large[rl] += 1
+    # What is left over is full up to rounding: prob stays 1.
+    return prob, alias

@@ -5,7 +5,7 @@
 Lookup is nearest-texel in uv (repeating), the NDF and σ tables are bilinear
 (:mod:`microfacet.ops`, shared with the numpy reference in :mod:`microfacet.brdf`).
 Sampling is a mixture of cosine-weighted diffuse and NDF sampling: a bin is drawn from
-the texel's table with probability ∝ D cos θ_h dω (binary search in a CDF) and a half
+the texel's table with probability ∝ D cos θ_h dω (Walker's alias method) and a half
 vector uniformly in solid angle inside it, so the sampling density is exactly the
 piecewise-constant ``pdf_h = mass_b / dω_b`` that :meth:`pdf` returns.
 
@@ -23,7 +23,7 @@ import numpy as np
 
 from microfacet import ops
 from microfacet.material import Material
-from microfacet.tables import SIGMA_GRID, bin_masses, sigma_tables
+from microfacet.tables import SIGMA_GRID, alias_tables, bin_masses, sigma_tables
 
 PLUGIN_NAME = "tabulated_microfacet"
 Flags = mi.BSDFFlags
@@ -105,10 +105,11 @@ class TabulatedMicrofacet(mi.BSDF):
         ndf = np.asarray(self.ndf.numpy(), dtype=np.float64)
         self.sigma = _opaque_float(sigma_tables(self.grid, ndf, SIGMA_GRID))
         pmf = bin_masses(self.grid, ndf)
-        cdf = np.cumsum(pmf, axis=1)
-        cdf[:, -1] = 1.0
+        prob, alias = alias_tables(pmf)
         self.pmf = _opaque_float(pmf)
-        self.cdf = _opaque_float(cdf)
+        self.alias_prob = _opaque_float(prob)
+        self.alias_index = mi.UInt32(alias.astype(np.uint32).ravel())
+        dr.make_opaque(self.alias_index)
 
     def _update_mixture(self) -> None:
         """Per-texel probability of sampling the specular lobe, from k_s and albedo."""
@@ -204,11 +205,14 @@ class TabulatedMicrofacet(mi.BSDF):
         return self._eval_and_pdf(ctx, si, wo, active)
 
     def _sample_half_vector(self, p, u, sample2, active):
-        """A bin by the texel's CDF, then a direction uniform in solid angle inside it."""
+        """A bin by the texel's alias table, then a direction uniform in solid angle
+        inside it."""
         g = self.grid
-        base = p["index"] * g.size
-        b = dr.binary_search(0, g.size - 1,
-                             lambda k: dr.gather(mi.Float, self.cdf, base + k, active) <= u)
+        scaled = u * g.size
+        j = dr.minimum(mi.UInt32(scaled), g.size - 1)
+        k = p["index"] * g.size + j
+        keep = (scaled - mi.Float(j)) < dr.gather(mi.Float, self.alias_prob, k, active)
+        b = dr.select(keep, j, dr.gather(mi.UInt32, self.alias_index, k, active))
         ring = b // g.n_phi
         col = b - ring * g.n_phi
         cos_t = dr.lerp(dr.gather(mi.Float, self.ring_cos, ring, active),

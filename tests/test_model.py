@@ -80,3 +80,16 @@ def test_brdf_matches_closed_form_ggx(rng):
         4 * wi[:, 2] * wo[:, 2])
     rel = np.sqrt(np.mean((f - ref) ** 2) / np.mean(ref ** 2))
     assert rel < 0.01
+
+
+def test_alias_tables_reproduce_the_distribution():
+    from microfacet.tables import alias_tables, bin_masses
+    tables = np.stack([GRID.tabulate(analytic.make_ndf(k, 0.05, 0.3)) for k in analytic.NDF_KINDS])
+    pmf = bin_masses(GRID, tables)
+    prob, alias = alias_tables(pmf)
+    n = pmf.shape[1]
+    rebuilt = prob / n
+    for r in range(len(pmf)):
+        np.add.at(rebuilt[r], alias[r], (1 - prob[r]) / n)
+    assert np.allclose(rebuilt, pmf, atol=1e-12)
+    assert np.all((prob >= 0) & (prob <= 1 + 1e-12))
