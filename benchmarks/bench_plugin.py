@@ -1,10 +1,11 @@
 """Render time of tabulated_microfacet against Mitsuba's built-in roughconductor on the
 same scene, resolution and spp (llvm_ad_rgb), and the memory of a loaded material.
 
-    python benchmarks/bench_plugin.py [--resolution 320 240] [--spp 64] [--repeats 3]
+
+    python benchmarks/bench_plugin.py [--resolution 320 240] [--spp 64] [--repeats 5]
 
 The ratio is measured in one run: both BSDFs render the same preview scene after a
-warm-up render (kernel compilation is excluded), best of N.
+warm-up render (kernel compilation is excluded), interleaved, best of N.
 """
 from __future__ import annotations
 
@@ -23,17 +24,20 @@ from microfacet.procedural import tabulate_material
 from mitsuba_plugin.scenes import preview_scene
 
 
-def best_time(scene, spp, repeats):
-    mi.render(scene, spp=spp)  # warm-up: compile
+def render_seconds(scene, spp, seed):
+    t = time.perf_counter()
+    dr.eval(mi.render(scene, spp=spp, seed=seed))
     dr.sync_thread()
-    times = []
-    for i in range(repeats):
-        t = time.perf_counter()
-        img = mi.render(scene, spp=spp, seed=i)
-        dr.eval(img)
-        dr.sync_thread()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    return time.perf_counter() - t
+
+
+def best_times(scenes, spp, repeats):
+    """Best-of-N render time of each scene, the scenes interleaved so that a busy
+    machine slows them alike; the first (compiling) render is not timed."""
+    for s in scenes:
+        render_seconds(s, spp, 0)
+    times = [[render_seconds(s, spp, i) for s in scenes] for i in range(repeats)]
+    return np.min(times, axis=0)
 
 
 def material_bytes(bsdf) -> int:
@@ -47,7 +51,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--resolution", type=int, nargs=2, default=(320, 240))
     ap.add_argument("--spp", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     au, av, eta = 0.15, 0.45, 1.5
     ks = float(ops.fresnel_dielectric(ops.NP, 1.0, eta))
@@ -59,8 +63,8 @@ def main():
                "eta": eta, "k": 0.0}
         tab = {"type": "tabulated_microfacet", "filename": folder}
         for light in ("point", "envmap"):
-            t_ref = best_time(mi.load_dict(preview_scene(ref, light, args.resolution)), args.spp, args.repeats)
-            t_tab = best_time(mi.load_dict(preview_scene(tab, light, args.resolution)), args.spp, args.repeats)
+            t_ref, t_tab = best_times([mi.load_dict(preview_scene(b, light, args.resolution))
+                                       for b in (ref, tab)], args.spp, args.repeats)
             rows.append((light, t_ref, t_tab, t_tab / t_ref))
 
         print(f"\nRender time, {mi.variant()}, {args.resolution[0]}x{args.resolution[1]}, "
