@@ -46,6 +46,10 @@ class BRDF:
         t, kc = self._canonical(rows, cols, k)
         return lookup(self.sigma_grid, self._sigma, t, kc)
 
+    def masking(self, rows, cols, k):
+        """G1(k) = (k·n) / σ(k) (Ashikhmin, Premože and Shirley 2000; method.md §2)."""
+        return np.maximum(k[..., 2], 0.0) / self.sigma(rows, cols, k)
+
     def specular(self, rows, cols, wi, wo):
         """The microfacet term without k_s: F̂(i·h; η) D(h) / (4 σ(i) σ(o)), shape (...,)."""
         h = wi + wo

@@ -77,8 +77,11 @@ class Material:
         self.eta = np.broadcast_to(np.asarray(self.eta, np.float32), (h, w)).copy()
         self.albedo = np.broadcast_to(np.asarray(self.albedo, np.float32), (h, w, 3)).copy()
         if self.coverage is None:
-            self.coverage = (np.ones((h, w), np.float32) if self.observed is None else
-                             self.observed.reshape(len(self.ndf), -1).mean(1)[self.ndf_index])
+            in_range = self.ndf_index.size and 0 <= self.ndf_index.min() and \
+                self.ndf_index.max() < len(self.ndf)
+            self.coverage = (self.observed.reshape(len(self.ndf), -1).mean(1)[self.ndf_index]
+                             if self.observed is not None and in_range
+                             else np.ones((h, w), np.float32))  # validate() reports bad indices
         self.coverage = np.asarray(self.coverage, np.float32)
 
     @property

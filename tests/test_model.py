@@ -93,3 +93,13 @@ def test_alias_tables_reproduce_the_distribution():
         np.add.at(rebuilt[r], alias[r], (1 - prob[r]) / n)
     assert np.allclose(rebuilt, pmf, atol=1e-12)
     assert np.all((prob >= 0) & (prob <= 1 + 1e-12))
+
+
+def test_masking_is_smith_g1_for_ggx(rng):
+    au, av = 0.3, 0.1
+    m = tabulate_material("ggx", au, av, rotation_deg=40.0, texels=(3, 2), pattern="uniform")
+    k = random_dirs(rng, 300, np.radians(80))
+    rows, cols = rng.integers(0, 2, 300), rng.integers(0, 3, 300)
+    g1 = BRDF(m).masking(rows, cols, k)
+    exact = 1 / (1 + analytic.ggx_lambda(rotate_z(k, -np.radians(40.0)), au, av))
+    assert np.max(np.abs(g1 / exact - 1)) < 5e-3
