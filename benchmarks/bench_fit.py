@@ -1,0 +1,69 @@
+"""Benchmark of the per-texel partial fit (method.md §5): texels per second and peak
+memory at 128² and 800² texels (the paper's size).
+
+Samples are generated directly from a known material (fitter.samples.reference_samples:
+exact BRDF values at the texel centres, the geometry of microfacet.reference.test_manifest)
+instead of writing and reading images, so that 800² texels need no 640,000-texel EXRs.
+The 800² case is timed on a subset of chunks (``--max-chunks``) and extrapolated: every
+chunk does the same work, independently of the others.
+
+    .venv/bin/python benchmarks/bench_fit.py [--sizes 128 800] [--lights 20 20]
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+import tracemalloc
+
+import numpy as np
+
+from fitter.partial import PartialNDFFit
+from fitter.samples import reference_samples
+from microfacet.procedural import tabulate_material
+from microfacet.reference import test_manifest
+
+
+def run(size, lights, chunk, max_chunks, n_lobes, ndf):
+    manifest = test_manifest(texels=(size, size), lights=lights, image_size=(64, 64))
+    mat = tabulate_material(ndf, 0.15, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2,
+                            albedo=(0.4, 0.3, 0.2), texels=(size, size), pattern="concentric")
+    n_total = size * size
+    n = min(n_total, chunk * max_chunks)
+    sel = np.linspace(0, n_total - 1, n).astype(np.int64)   # spread over the sample
+    t0 = time.perf_counter()
+    samples = reference_samples(manifest, mat, texels=sel)
+    t_samples = time.perf_counter() - t0
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    fit = PartialNDFFit(chunk=chunk, n_lobes=n_lobes).fit(samples)
+    t_fit = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    rate = n / t_fit
+    return dict(size=size, texels=n_total, timed=n, lights=int(np.prod(lights)),
+                iters=fit.n_iter_, rate=rate, eta_total_s=n_total / rate,
+                peak_mib=peak / 2**20, samples_s=t_samples)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[128, 800])
+    ap.add_argument("--lights", type=int, nargs=2, default=[20, 20])
+    ap.add_argument("--chunk", type=int, default=2048)
+    ap.add_argument("--max-chunks", type=int, default=2)
+    ap.add_argument("--lobes", type=int, default=1)
+    ap.add_argument("--ndf", default="ggx", help="ground-truth NDF (satin2 with --lobes 2)")
+    a = ap.parse_args()
+    print(f"ground truth {a.ndf}, {a.lobes}-lobe prior, chunks of {a.chunk} texels")
+    print(f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>9} "
+          f"{'full fit (s)':>12} {'peak MiB (fit)':>14} {'max RSS MiB':>11}")
+    for size in a.sizes:
+        r = run(size, tuple(a.lights), a.chunk, a.max_chunks, a.lobes, a.ndf)
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"{size:>5}x{size:<4} {r['timed']:>7} {r['lights']:>6} {r['iters']:>5} "
+              f"{r['rate']:>9.1f} {r['eta_total_s']:>12.0f} {r['peak_mib']:>14.0f} {rss:>11.0f}")
+
+
+if __name__ == "__main__":
+    main()

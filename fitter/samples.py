@@ -1,0 +1,229 @@
+"""From a capture folder to per-texel BRDF samples (method.md §5, step 1).
+
+The sample is planar, so every image is rectified onto the texel grid by the homography
+of the plane z = 0 (:func:`plane_homography`): each texel centre X is mapped to its
+continuous pixel position and the image is sampled there bilinearly (pixel centres at
+(col + ½, row + ½), capture.py). The radiance I_q(X) becomes a BRDF sample
+
+    ρ_q(X) = I_q(X) · ||P_q − X||² / (L_q (n·i_q))      (microfacet.radiometry)
+
+with i_q, o the unit directions from X to the light and to the camera.
+
+Exclusions are never silent. :func:`extract_samples` drops, and lists in
+``TexelSamples.exclusions``:
+
+- ``missing``: image files listed in the manifest that do not exist;
+- ``corrupt``: files that are not readable EXRs, lack an RGB channel, or have the
+  wrong size (file → reason);
+- ``nonfinite``: per image, the number of texels whose bilinear taps hold NaN or Inf;
+- ``saturated``: per image, the number of texels with a tap at or above the camera's
+  saturation level (the true value is unknown, so the sample is dropped);
+- ``outside``: texels whose footprint is not fully inside the image (all samples).
+
+A dropped sample has ``valid = False``. If fewer than ``min_image_fraction`` of the
+images are usable (or any is unusable with ``strict=True``) a
+:class:`~microfacet.exr.FormatError` naming the files is raised instead.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from microfacet.capture import Camera, Manifest
+from microfacet.exr import FormatError, read_channel
+from microfacet.radiometry import brdf_from_radiance, light_directions, view_directions
+
+
+@dataclass
+class TexelSamples:
+    """BRDF samples of N texels under Q lights, in the texel frame (= world frame).
+
+    ``wi`` (Q, N, 3) towards the lights, ``wo`` (N, 3) towards the camera, ``rho``
+    (Q, N, 3) BRDF values, ``valid`` (Q, N) which samples may be used.
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    wi: np.ndarray
+    wo: np.ndarray
+    rho: np.ndarray
+    valid: np.ndarray
+    exclusions: dict = field(default_factory=dict)
+
+    @property
+    def n_texels(self) -> int:
+        return len(self.rows)
+
+    @property
+    def n_lights(self) -> int:
+        return self.wi.shape[0]
+
+    def subset(self, sel) -> "TexelSamples":
+        """The samples of texels ``sel`` (a slice or index array)."""
+        return TexelSamples(self.rows[sel], self.cols[sel], self.wi[:, sel], self.wo[sel],
+                            self.rho[:, sel], self.valid[:, sel], self.exclusions)
+
+
+def texel_indices(manifest: Manifest, texels=None) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the selected texels. ``texels``: None (all, row-major), a slice or
+    array of flat row-major indices, or a (rows, cols) pair."""
+    w, h = manifest.sample.texels
+    if isinstance(texels, tuple) and len(texels) == 2:
+        rows, cols = (np.asarray(a, dtype=np.int64).ravel() for a in texels)
+        return rows, cols
+    flat = np.arange(w * h)
+    flat = flat if texels is None else flat[texels]
+    return flat // w, flat % w
+
+
+def texel_geometry(manifest: Manifest, rows, cols):
+    """Texel centres X (N, 3), light directions i_q (Q, N, 3), squared light distances
+    (Q, N) and view directions o (N, 3)."""
+    x = manifest.sample.texel_positions()[rows, cols]
+    lights = np.stack([im.light_position for im in manifest.images])
+    wi, dist2 = light_directions(lights, x)
+    return x, wi, dist2, view_directions(manifest.camera.position, x)
+
+
+def plane_homography(camera: Camera) -> np.ndarray:
+    """3×3 H with (u, v, 1) ∝ H (x, y, 1) for points (x, y, 0) of the sample plane:
+    H = K [r₁ r₂ t] (the pinhole model of capture.py restricted to z = 0)."""
+    k = np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
+    return k @ np.column_stack([camera.rotation[:, 0], camera.rotation[:, 1], camera.translation])
+
+
+def rectify_positions(camera: Camera, points) -> np.ndarray:
+    """Continuous pixel positions (N, 2) of plane points (N, 3) through the homography."""
+    p = np.column_stack([points[:, 0], points[:, 1], np.ones(len(points))]) @ plane_homography(camera).T
+    return p[:, :2] / p[:, 2:3]
+
+
+def bilinear_taps(camera: Camera, uv):
+    """Integer pixel indices (N, 4) × 2 and weights (N, 4) of the bilinear footprint of
+    each position, and which positions have their whole footprint inside the image."""
+    fx = uv[:, 0] - 0.5
+    fy = uv[:, 1] - 0.5
+    c0 = np.floor(fx).astype(np.int64)
+    r0 = np.floor(fy).astype(np.int64)
+    s, t = fx - c0, fy - r0
+    inside = (c0 >= 0) & (r0 >= 0) & (c0 + 1 < camera.width) & (r0 + 1 < camera.height)
+    c0 = np.clip(c0, 0, camera.width - 2)
+    r0 = np.clip(r0, 0, camera.height - 2)
+    cols = np.stack([c0, c0 + 1, c0, c0 + 1], -1)
+    rows = np.stack([r0, r0, r0 + 1, r0 + 1], -1)
+    w = np.stack([(1 - s) * (1 - t), s * (1 - t), (1 - s) * t, s * t], -1)
+    return rows, cols, w, inside
+
+
+def extract_samples(folder, manifest: Manifest | None = None, texels=None, strict: bool = False,
+                    min_image_fraction: float = 0.5, progress: bool = False) -> TexelSamples:
+    """BRDF samples of the selected texels from the capture in ``folder`` (method.md §5.1).
+
+    Reads every image once; call it per chunk of texels to bound memory (Q × N × 3
+    values). See the module docstring for what is excluded and reported.
+    """
+    folder = Path(folder)
+    manifest = Manifest.load(folder) if manifest is None else manifest
+    cam = manifest.camera
+    rows, cols = texel_indices(manifest, texels)
+    x, wi, dist2, wo = texel_geometry(manifest, rows, cols)
+    prow, pcol, pw, inside = bilinear_taps(cam, rectify_positions(cam, x))
+    q, n = wi.shape[:2]
+    radiance = np.zeros((q, n, 3))
+    valid = np.broadcast_to(inside, (q, n)).copy()
+    ex = {"missing": [], "corrupt": {}, "nonfinite": {}, "saturated": {},
+          "outside": int(np.count_nonzero(~inside))}
+    images = manifest.images
+    if progress:
+        from tqdm import tqdm
+        images = tqdm(images, desc="reading images", unit="img", leave=False)
+    for k, im in enumerate(images):
+        path = folder / im.file
+        if not path.is_file():
+            ex["missing"].append(im.file)
+            valid[k] = False
+            continue
+        try:
+            pix = read_channel(path, "RGB", (cam.height, cam.width, 3))
+        except FormatError as e:
+            ex["corrupt"][im.file] = e.problem
+            valid[k] = False
+            continue
+        taps = pix[prow, pcol].astype(np.float64)              # (N, 4, 3) raw pixel values
+        finite = np.all(np.isfinite(taps), axis=(1, 2))
+        saturated = finite & np.any(taps >= cam.saturation, axis=(1, 2))
+        bad_nf = inside & ~finite
+        bad_sat = inside & saturated
+        if bad_nf.any():
+            ex["nonfinite"][im.file] = int(bad_nf.sum())
+        if bad_sat.any():
+            ex["saturated"][im.file] = int(bad_sat.sum())
+        ok = finite & ~saturated
+        valid[k] &= ok
+        radiance[k] = np.where(ok[:, None], np.einsum("nt,ntc->nc", pw, np.nan_to_num(taps)), 0.0)
+        radiance[k] /= im.exposure_s
+    _check_usable(folder, manifest, ex, strict, min_image_fraction)
+    intensity = np.stack([im.intensity for im in manifest.images])
+    rho = brdf_from_radiance(radiance, intensity, wi, dist2)
+    valid &= np.all(np.isfinite(rho), axis=-1)
+    rho = np.where(valid[..., None], rho, 0.0)
+    return TexelSamples(rows, cols, wi, wo, rho, valid, ex)
+
+
+def _check_usable(folder, manifest, ex, strict, min_image_fraction):
+    bad = ex["missing"] + list(ex["corrupt"])
+    q = len(manifest.images)
+    if q == 0:
+        raise FormatError(folder / "manifest.json", "lists no images")
+    if bad and (strict or (q - len(bad)) < min_image_fraction * q):
+        detail = "; ".join([f"{f}: file is missing" for f in ex["missing"]]
+                           + [f"{f}: {p}" for f, p in ex["corrupt"].items()])
+        why = "strict mode" if strict else (f"only {q - len(bad)} of {q} images usable, "
+                                            f"need {min_image_fraction:.0%}")
+        raise FormatError(folder, f"unusable capture images ({why}): {detail}")
+
+
+def summarize_exclusions(ex: dict) -> list[str]:
+    """Human-readable lines describing what :func:`extract_samples` dropped."""
+    lines = []
+    if ex.get("missing"):
+        lines.append(f"{len(ex['missing'])} missing image(s) excluded: "
+                     + ", ".join(ex["missing"][:5]) + (" ..." if len(ex["missing"]) > 5 else ""))
+    for f, p in list(ex.get("corrupt", {}).items())[:5]:
+        lines.append(f"corrupt image excluded: {f}: {p}")
+    if len(ex.get("corrupt", {})) > 5:
+        lines.append(f"... {len(ex['corrupt']) - 5} more corrupt images excluded")
+    for key, what in (("nonfinite", "NaN/Inf"), ("saturated", "saturated")):
+        d = ex.get(key, {})
+        if d:
+            lines.append(f"{sum(d.values())} {what} texel sample(s) excluded in {len(d)} image(s)")
+    if ex.get("outside"):
+        lines.append(f"{ex['outside']} texel(s) outside the image (no samples)")
+    return lines
+
+
+def merge_exclusions(a: dict, b: dict) -> dict:
+    """Combine the exclusion reports of two chunks of texels."""
+    out = {"missing": sorted(set(a.get("missing", [])) | set(b.get("missing", []))),
+           "corrupt": {**a.get("corrupt", {}), **b.get("corrupt", {})},
+           "outside": a.get("outside", 0) + b.get("outside", 0)}
+    for key in ("nonfinite", "saturated"):
+        d = dict(a.get(key, {}))
+        for f, c in b.get(key, {}).items():
+            d[f] = d.get(f, 0) + c
+        out[key] = d
+    return out
+
+
+def reference_samples(manifest: Manifest, material, texels=None) -> TexelSamples:
+    """Exact, noise-free samples of a known material at the texel centres, straight from
+    the BRDF (no images): for tests and benchmarks at sizes where images would be huge."""
+    from microfacet.brdf import BRDF
+    rows, cols = texel_indices(manifest, texels)
+    _, wi, _, wo = texel_geometry(manifest, rows, cols)
+    rho = BRDF(material)(rows[None], cols[None], wi, np.broadcast_to(wo, wi.shape))
+    valid = np.ones(wi.shape[:2], bool)
+    return TexelSamples(rows, cols, wi, wo, rho, valid, {"missing": [], "corrupt": {},
+                        "nonfinite": {}, "saturated": {}, "outside": 0})

@@ -1,0 +1,113 @@
+"""``fit-material fit CAPTURE -o MATERIAL`` (fitter.fit_cli): end to end on an ideal
+capture, resumable checkpoints, the synthesis hook, clear errors."""
+from __future__ import annotations
+
+import shutil
+import sys
+import types
+
+import numpy as np
+import pytest
+
+import fitter.fit_cli as fit_cli
+from fitter.cli import main
+from microfacet.capture import Manifest
+from microfacet.material import Material
+from microfacet.procedural import tabulate_material
+from microfacet.reference import test_manifest, write_reference_capture
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cap")
+    mat = tabulate_material("ggx", 0.15, 0.3, rotation_deg=30, eta=1.5, ks=0.2,
+                            albedo=(0.4, 0.3, 0.2), texels=(4, 3), pattern="concentric")
+    write_reference_capture(folder, test_manifest(texels=(4, 3), lights=(16, 16)), mat)
+    return folder, mat
+
+
+def _run(argv, capsys):
+    code = 0
+    try:
+        main(argv)
+    except SystemExit as e:
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_fit_writes_a_partial_material(capture, tmp_path, capsys):
+    folder, truth = capture
+    out = tmp_path / "mat"
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--chunk", "5"], capsys)
+    assert code == 0, stdout
+    mat = Material.load(out)
+    assert (mat.width, mat.height) == (4, 3) and mat.n_ndfs == 12
+    assert mat.observed is not None and 0.3 < mat.coverage.mean() < 0.95
+    np.testing.assert_allclose(mat.coverage.ravel(), mat.observed.reshape(12, -1).mean(1), rtol=1e-6)
+    assert mat.provenance["fallback"] and "lobe" in mat.provenance["fallback"]
+    assert np.abs(mat.eta - 1.5).max() < 0.05 and np.abs(mat.ks / 0.2 - 1).max() < 0.03
+    assert np.abs(mat.albedo - truth.albedo).max() < 0.01
+    assert not (tmp_path / ".mat.work").exists()          # removed after success
+
+
+def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):
+    folder, _ = capture
+    out, work = tmp_path / "mat", tmp_path / "work"
+    args = ["fit", str(folder), "-o", str(out), "--no-synthesis", "--chunk", "4",
+            "--work", str(work), "--keep-work"]
+    assert _run(args, capsys)[0] == 0
+    assert len(list(work.glob("fit_*.npz"))) == 3
+    first = Material.load(out)
+
+    def boom(*a, **k):
+        raise AssertionError("samples re-extracted although checkpoints exist")
+    monkeypatch.setattr(fit_cli, "extract_samples", boom)
+    assert _run(args, capsys)[0] == 0                     # all chunks from checkpoints
+    np.testing.assert_array_equal(Material.load(out).ndf, first.ndf)
+    # other options: the checkpoints are stale and must not be reused
+    with pytest.raises(AssertionError, match="re-extracted"):
+        main(args + ["--iterations", "5"])
+
+
+def test_synthesis_hook_and_refit(capture, tmp_path, capsys, monkeypatch):
+    """With a synthesis module, its completed tables are refitted (method.md §5.5) and
+    its masks and confidence are stored."""
+    folder, truth = capture
+    calls = {}
+
+    def synthesize(grid, tables, observed, **kw):
+        calls["shape"] = tables.shape
+        done = truth.texel_ndfs().reshape(tables.shape)    # a perfect synthesis
+        return types.SimpleNamespace(tables=done, synthesized=~observed,
+                                     confidence=np.full(len(tables), 0.9))
+    monkeypatch.setitem(sys.modules, "fitter.synthesis", types.SimpleNamespace(synthesize=synthesize))
+    out = tmp_path / "mat"
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out)], capsys)
+    assert code == 0 and "refit" in stdout
+    mat = Material.load(out)
+    assert calls["shape"] == (12, 32, 96)
+    assert mat.synthesized is not None and np.all(mat.synthesized == ~mat.observed)
+    np.testing.assert_allclose(mat.confidence, 0.9)
+    assert np.abs(mat.eta - 1.5).max() < 0.05
+
+
+def test_bad_capture_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "cap").mkdir()
+    code, _, err = _run(["fit", str(tmp_path / "cap"), "-o", str(tmp_path / "m")], capsys)
+    assert code == 2 and "manifest.json" in err and err.startswith("error:")
+
+
+def test_excluded_images_are_reported(capture, tmp_path, capsys):
+    folder = tmp_path / "cap"
+    shutil.copytree(capture[0], folder)
+    m = Manifest.load(folder)
+    for im in m.images[:3]:
+        (folder / im.file).unlink()
+    (folder / m.images[3].file).write_text("junk")
+    code, _, err = _run(["fit", str(folder), "-o", str(tmp_path / "m"), "--no-synthesis"], capsys)
+    assert code == 0
+    assert "3 missing image(s) excluded" in err and "corrupt image excluded" in err
+    code, _, err = _run(["fit", str(folder), "-o", str(tmp_path / "m"), "--strict",
+                         "--no-synthesis"], capsys)
+    assert code == 2 and "strict" in err
