@@ -23,7 +23,8 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
    :mod:`microfacet.tables`, looked up bilinearly, exactly as :class:`microfacet.brdf.BRDF`
    renders), re-estimate, until the table changes by less than ``tol``.
 6. k_s = ∫ P(h) (h·n) dω over the completed table; D = P / k_s.
-7. η: a grid search over η ∈ [ETA_MIN, 20] (log-spaced in η − 1), refined by a parabola.
+7. η: a grid search over η ∈ ops.ETA_FIT_RANGE = [1.2, 20] (log-spaced in η − 1), refined
+   by a parabola.
 
 Identifiability of η and the fallback (method.md §5 says nothing here): with one fixed
 view, each half vector is seen with exactly one light, so cos θ_d = o·h is a function of
@@ -59,8 +60,8 @@ from .samples import TexelSamples
 
 #: Rec. 709 luminance weights: the one channel the NDF is fitted in (method.md §5.3).
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
-#: Largest η searched (F̂ is almost flat beyond it).
-ETA_MAX = 20.0
+#: The η search range (F̂ is almost flat beyond 20; see ops.ETA_FIT_RANGE for the floor).
+ETA_FIT_MIN, ETA_MAX = ops.ETA_FIT_RANGE
 #: Samples with E below this fraction of the texel's peak carry no weight in the lobe fit.
 SIGNAL_FLOOR = 1e-3
 #: The lobe fit weighs relative errors of E by (E / E_max)^this: > 0 makes the bright
@@ -326,8 +327,8 @@ def masked_quantile(a, mask, q):
 
 # -- the fit ----------------------------------------------------------------------------
 def eta_candidates(n: int = 16) -> np.ndarray:
-    """η values of the grid search: log-spaced in η − 1 over [ETA_MIN − 1, ETA_MAX − 1]."""
-    return 1.0 + np.geomspace(ops.ETA_MIN - 1.0, ETA_MAX - 1.0, n)
+    """η values of the grid search: log-spaced in η − 1 over [ETA_FIT_MIN − 1, ETA_MAX − 1]."""
+    return 1.0 + np.geomspace(ETA_FIT_MIN - 1.0, ETA_MAX - 1.0, n)
 
 
 @dataclass
@@ -529,7 +530,7 @@ class PartialNDFFit:
     def _search_eta(self, c, p, base, lobe, eta, coarse: bool):
         """η per texel (method.md §5.7, with the prior of the module docstring): the η for
         which E = P / F̂(η) is best explained by the prior. With ``coarse``: a log-spaced
-        grid over [ETA_MIN, ETA_MAX], then 9 values spanning the best one's neighbours;
+        grid over [ETA_FIT_MIN, ETA_MAX], then 9 values spanning the best one's neighbours;
         otherwise 9 values around the current η. A parabola through the best triple
         gives the final value. Every candidate's lobes start from the converged ones."""
         n = p.shape[1]
@@ -547,7 +548,7 @@ class PartialNDFFit:
         denom = r0 - 2 * r1 + r2
         frac = np.where(denom > 0, 0.5 * (r0 - r2) / np.where(denom > 0, denom, 1.0), 0.0)
         tb = t[k, cols] + np.clip(frac, -1.0, 1.0) * (t[1] - t[0])
-        return np.clip(1.0 + np.exp(tb), ops.ETA_MIN, ETA_MAX)
+        return np.clip(1.0 + np.exp(tb), ETA_FIT_MIN, ETA_MAX)
 
     def _eta_residuals(self, c, p, base, t, warm):
         """Misfit of the prior for η = 1 + exp(t), t (K, N) per texel: (K, N), and the

@@ -18,6 +18,12 @@ INV_PI = 1.0 / math.pi
 #: Smallest index of refraction the Fresnel term accepts (F(1; η) → 0 as η → 1).
 ETA_MIN = 1.001
 
+#: The range fits search for η. Below about 1.2 the normalised Fresnel F̂ = F/F(1; η)
+#: rises by orders of magnitude towards grazing (F̂(0.2) ≈ 550 at η = 1.001), angles a
+#: single fixed view barely constrains, so a fit could exploit it on the observed angles
+#: and explode in novel views. Real dielectrics have η ≥ 1.3; metals behave as large η.
+ETA_FIT_RANGE = (1.2, 20.0)
+
 
 class NumpyOps:
     """The array operations the formulas use, with numpy."""

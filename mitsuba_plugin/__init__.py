@@ -5,7 +5,8 @@ Importing this package
 1. points Dr.Jit at a libLLVM it accepts (``DRJIT_LIBLLVM_PATH``), unless already set;
 2. selects a JIT variant unless one is already selected: ``llvm_ad_rgb`` by default,
    or the variant named by ``MICROFACET_VARIANT`` (for example ``cuda_ad_rgb``);
-3. registers ``tabulated_microfacet`` for that variant.
+3. registers ``tabulated_microfacet`` (and ``ward``, the analytic baseline of
+   :mod:`fitter.baselines`) for that variant.
 
 Call :func:`set_variant` to switch variants later; it re-registers the plugin.
 """
@@ -43,9 +44,10 @@ def set_variant(name: str | None = None) -> str:
         raise RuntimeError(llvm._advice())
     mi.set_variant(name)
     # The BSDF class derives from this variant's mi.BSDF: (re)define it now.
-    module = sys.modules.get(f"{__name__}.bsdf")
-    module = importlib.reload(module) if module else importlib.import_module(f"{__name__}.bsdf")
-    module.register()
+    for name in ("bsdf", "ward"):  # tabulated_microfacet, and the Ward baseline
+        module = sys.modules.get(f"{__name__}.{name}")
+        module = importlib.reload(module) if module else importlib.import_module(f"{__name__}.{name}")
+        module.register()
     return name
 
 

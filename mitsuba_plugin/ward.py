@@ -43,7 +43,8 @@ class Ward(mi.BSDF):
 
         if "filename" not in props:
             raise ValueError(f"{PLUGIN_NAME}: the 'filename' property (Ward parameter folder) is required")
-        path = Path(str(mi.Thread.thread().file_resolver().resolve(str(props["filename"]))))
+        resolver = mi.file_resolver() if hasattr(mi, "file_resolver") else mi.Thread.thread().file_resolver()
+        path = Path(str(resolver.resolve(str(props["filename"]))))
         self.filename = path
         self.set_maps(WardMaps.load(path))
         self.m_components = [GLOSSY, DIFFUSE]

@@ -1,0 +1,66 @@
+"""Round-trip benchmark (issue 6): the embedded default ground truth and the three RGL
+measured materials (../shared/data/rgl, skipped when absent) through the simulated rig,
+the fit and the baselines; prints the PSNR table (held-out lights and novel views per
+method) and the wall time, and writes each report under OUT/<name>/.
+
+    .venv/bin/python benchmarks/bench_roundtrip.py [--out out/bench_roundtrip] [--texels 32 32]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fitter.roundtrip import (DEFAULT_GT, FIT, RGL_DIR, RoundTripConfig,  # noqa: E402
+                              format_table, run_roundtrip)
+from fitter.roundtrip_cli import DEMO_RIG, DEMO_TEXELS  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench_roundtrip"))
+    ap.add_argument("--texels", type=int, nargs=2, default=DEMO_TEXELS,
+                    help="texel grid (the default ground truth is re-tabulated at this size)")
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--only", nargs="*", default=None, help="names to run (default, or RGL file stems)")
+    args = ap.parse_args(argv)
+
+    cases = [("default", str(DEFAULT_GT))]
+    if RGL_DIR.is_dir():
+        cases += [(p.stem, str(p)) for p in sorted(RGL_DIR.glob("*.bsdf"))]
+    else:
+        print(f"skipping the RGL materials: {RGL_DIR} is absent")
+    if args.only:
+        cases = [c for c in cases if c[0] in args.only]
+
+    rows, results = {}, {}
+    for name, gt in cases:
+        cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=tuple(args.texels),
+                              resolution=args.resolution, spp=args.spp, progress=False)
+        t0 = time.perf_counter()
+        s = run_roundtrip(gt, Path(args.out) / name, cfg)
+        wall = time.perf_counter() - t0
+        results[name] = {"psnr_table": s["psnr_table"], "wall_s": wall,
+                         "ndf_errors": s.get("ndf_errors"), "timings_s": s["timings_s"]}
+        print(f"\n== {name} ({gt}), {wall:.0f} s")
+        print(format_table(s["psnr_table"]))
+        t = s["psnr_table"]
+        beats = {k: all(t[FIT][k] > t[m][k] for m in t if m != FIT) for k in t[FIT]}
+        print("tabulated beats every baseline: " + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in beats.items()))
+        rows[name] = {k: t[FIT][k] - max(t[m][k] for m in t if m != FIT) for k in t[FIT]}
+    print("\nmargin of the tabulated fit over the best baseline (dB):")
+    print(format_table(rows))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

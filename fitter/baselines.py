@@ -1,0 +1,508 @@
+"""Analytic baselines fitted per texel to the same samples as the tabulated model
+(method.md §7): isotropic Ward, anisotropic Ward (Ward 1992) and anisotropic GGX.
+
+Every baseline has the dichromatic form of method.md §2 with an analytic specular lobe,
+
+    ρ(i, o) = a_d/π + k_s · g(i, o; θ)          (per RGB channel; θ shared by channels)
+
+- Ward (1992, eq. 5):  g = exp(−tan²θ_h (cos²φ_h/α_u² + sin²φ_h/α_v²))
+                           / (4π α_u α_v √(cos θ_i cos θ_o)),
+  with φ_h measured from a fitted tangent direction (angle ψ); isotropic: α_u = α_v.
+  Written as D_Ward(h) cos³θ_h / (4 √(cos θ_i cos θ_o)) with D_Ward from
+  :func:`microfacet.analytic.ward`, so the lobe is defined once.
+- GGX: our microfacet model (method.md §2) with the anisotropic GGX NDF turned by ψ,
+  g = F̂(i·h; η) D_GGX(h) / (4 σ(i) σ(o)), σ(k) = (k·n)(1 + Λ(k)) (Smith = the
+  projected area of method.md §2). Its material folder renders with
+  ``tabulated_microfacet``.
+
+Fitting is vectorised over texels: for a given θ the colours (a_d, k_s) are the
+closed-form solution of a 2 × 2 non-negative least-squares problem per channel
+(variable projection), θ is initialised by a coarse grid search and refined by a
+batched Levenberg–Marquardt with forward-difference Jacobians. The loss is the
+squared error of ρ·cos θ_i, i.e. of the image radiance up to the light's intensity
+and 1/r², so the baselines are fitted to what the comparisons measure.
+
+Samples follow :class:`fitter.samples.TexelSamples`: ``wi`` (Q, N, 3) towards the
+lights, ``wo`` (N, 3) towards the camera, ``rho`` (Q, N, 3), ``valid`` (Q, N), and
+``rows``/``cols`` (N,) naming the texels.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from microfacet import analytic, ops
+from microfacet.exr import FormatError, read_channel, write_exr
+from microfacet.grid import DEFAULT_GRID, NDFGrid, rotate_z
+from microfacet.material import Material
+
+#: Bounds of the roughness and of the GGX baseline's index of refraction during fitting.
+#: η is kept in the range of real dielectrics: as η → 1, F(1; η) → 0 and the normalised
+#: Fresnel F̂ = F/F(1; η) grows without bound at grazing angles (≈ 4·10⁶ at η = 1.001),
+#: which a fit may exploit on the observed angles and which then explodes at the
+#: grazing angles of a novel view.
+ALPHA_MIN, ALPHA_MAX = 0.01, 1.5
+ETA_MIN, ETA_MAX = 1.2, 4.0
+WARD_FORMAT = "ward-parameter-maps"
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def half_vectors(wi, wo):
+    """h = normalize(i + o) (method.md §1); ``wo`` broadcasts against ``wi``."""
+    return _unit(wi + wo)
+
+
+# -- the analytic specular lobes g(i, o; θ) --------------------------------------------
+def ward_lobe(wi, wo, alpha_u, alpha_v, angle):
+    """Ward's (1992) anisotropic specular lobe without ρ_s; (Q, N) for per-texel (N,)
+    parameters. Zero below the horizon."""
+    h = half_vectors(wi, wo)
+    hl = rotate_z(h, -angle)                    # into the lobe's frame (tangent at ψ)
+    ci = np.clip(wi[..., 2], 0.0, 1.0)
+    co = np.clip(np.broadcast_to(wo, wi.shape)[..., 2], 0.0, 1.0)
+    d = analytic.ward(hl, alpha_u, alpha_v)     # exp(...) / (π α_u α_v cos³θ_h)
+    g = d * np.maximum(hl[..., 2], 0.0) ** 3 / (4.0 * np.sqrt(np.maximum(ci * co, 1e-12)))
+    return np.where((ci > 0) & (co > 0), g, 0.0)
+
+
+def ggx_lobe(wi, wo, alpha_u, alpha_v, angle, eta):
+    """F̂ D_GGX / (4 σ(i) σ(o)) of method.md §2 with an anisotropic GGX NDF turned by
+    ``angle`` about n; (Q, N)."""
+    wo = np.broadcast_to(wo, wi.shape)
+    h = half_vectors(wi, wo)
+    d = analytic.ggx(rotate_z(h, -angle), alpha_u, alpha_v)
+
+    def sigma(k):  # projected area = (k·n)(1 + Λ) for Smith GGX (Heitz 2014)
+        return np.maximum(k[..., 2], 1e-9) * (1.0 + analytic.ggx_lambda(rotate_z(k, -angle),
+                                                                        alpha_u, alpha_v))
+
+    fr = ops.fresnel_normalised(ops.NP, np.sum(wi * h, -1), eta)
+    g = ops.specular_brdf(1.0, fr, d, sigma(wi), sigma(wo))
+    return np.where((wi[..., 2] > 0) & (wo[..., 2] > 0), g, 0.0)
+
+
+# -- the fit: variable projection + grid search + batched Levenberg–Marquardt ------------
+def _solve_colours(g, rho, w2):
+    """Per texel and channel, min Σ_q w² (d + k g − ρ)² over d ∈ [0, 1/π], k ≥ 0.
+
+    ``g`` (Q, N), ``rho`` (Q, N, 3), ``w2`` (Q, N) (zero for invalid samples).
+    Returns the albedo a_d = π d (N, 3), k_s (N, 3) and the weighted RSS (N,).
+    """
+    s11 = w2.sum(0)[:, None]
+    s1g = (w2 * g).sum(0)[:, None]
+    sgg = (w2 * g * g).sum(0)[:, None]
+    s1r = np.einsum("qn,qnc->nc", w2, rho)
+    sgr = np.einsum("qn,qnc->nc", w2 * g, rho)
+    det = s11 * sgg - s1g * s1g
+    ok = det > 1e-12 * np.maximum(s11 * sgg, 1e-300)
+    safe = np.where(ok, det, 1.0)
+    d = np.where(ok, (sgg * s1r - s1g * sgr) / safe, s1r / np.maximum(s11, 1e-300))
+    k = np.where(ok, (s11 * sgr - s1g * s1r) / safe, 0.0)
+    # Active set: a negative lobe means diffuse only; then clip d and re-solve k.
+    d = np.where(k < 0, s1r / np.maximum(s11, 1e-300), d)
+    d = np.clip(d, 0.0, 1.0 / np.pi)
+    k = np.maximum((sgr - d * s1g) / np.maximum(sgg, 1e-300), 0.0)
+    k = np.where(sgg > 0, k, 0.0)
+    res = d[None] + k[None] * g[..., None] - rho
+    rss = np.einsum("qn,qnc->n", w2, res * res)
+    return np.pi * d, k, rss
+
+
+def _weights(samples):
+    """w² = cos²θ_i on valid samples: the loss is on ρ cos θ_i (image radiance)."""
+    c = np.clip(samples.wi[..., 2], 0.0, 1.0)
+    valid = np.asarray(samples.valid, bool) & np.isfinite(samples.rho).all(-1)
+    return np.where(valid, c * c, 0.0), valid
+
+
+class AnalyticBaseline:
+    """A dichromatic BRDF with an analytic lobe, fitted per texel (scikit-learn style).
+
+    ``fit(samples)`` sets ``params_`` (dict of per-texel arrays: albedo (N, 3), ks
+    (N, 3) and the lobe's parameters) and ``rss_``; ``predict(wi, wo)`` returns ρ
+    (Q, N, 3) for the fitted texels.
+    """
+
+    name = "baseline"
+    #: names of the nonlinear parameters θ, in the fit's unconstrained coordinates
+    theta_names: tuple[str, ...] = ()
+
+    def __init__(self, n_iter: int = 30, chunk: int = 1024, grid_samples: int = 64,
+                 lm_samples: int = 256, tol: float = 1e-6):
+        self.n_iter = n_iter
+        self.chunk = chunk
+        self.grid_samples = grid_samples
+        self.lm_samples = lm_samples
+        self.tol = tol
+
+    # subclasses: candidate grid, θ → lobe parameters, lobe evaluation
+    def _grid(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _decode(self, theta) -> dict:
+        raise NotImplementedError
+
+    def _lobe(self, wi, wo, p) -> np.ndarray:
+        raise NotImplementedError
+
+    def _clip(self, theta):
+        return theta
+
+    # -- fitting ------------------------------------------------------------------------
+    def _rss(self, wi, wo, rho, w2, theta):
+        return _solve_colours(self._lobe(wi, wo, self._decode(theta)), rho, w2)
+
+    def _residuals(self, wi, wo, rho, w2, theta):
+        g = self._lobe(wi, wo, self._decode(theta))
+        a, k, rss = _solve_colours(g, rho, w2)
+        r = np.sqrt(w2)[..., None] * (a[None] / np.pi + k[None] * g[..., None] - rho)
+        return r.transpose(1, 0, 2).reshape(len(theta), -1), rss
+
+    @staticmethod
+    def _subset(wi, rho, w2, k):
+        """Per texel, ``k`` samples: the brightest k/2 (where the lobe is) and an even
+        spread of the rest; None if there are no more than k."""
+        q = wi.shape[0]
+        if q <= k:
+            return None
+        y = np.where(w2 > 0, np.sqrt(w2) * rho.mean(-1), -np.inf)
+        top = np.argsort(-y, axis=0)[: k // 2]                          # (k/2, N)
+        spread = np.linspace(0, q - 1, k - k // 2).astype(int)
+        return np.concatenate([top, np.broadcast_to(spread[:, None], (len(spread), y.shape[1]))])
+
+    @classmethod
+    def _take(cls, wi, rho, w2, k):
+        idx = cls._subset(wi, rho, w2, k)
+        if idx is None:
+            return wi, rho, w2
+        return (np.take_along_axis(wi, idx[..., None], 0), np.take_along_axis(rho, idx[..., None], 0),
+                np.take_along_axis(w2, idx, 0))
+
+    def _fit_chunk(self, wi, wo, rho, w2):
+        """Coarse grid search on ``grid_samples`` samples per texel, then LM on
+        ``lm_samples`` (the colours are solved on all samples afterwards)."""
+        n = wi.shape[1]
+        gwi, grho, gw2 = self._take(wi, rho, w2, self.grid_samples)
+        cands = self._grid()
+        best = np.full(n, np.inf)
+        theta = np.repeat(cands[:1], n, axis=0)
+        for c in cands:            # loop over candidates, vectorised over texels
+            rss = self._rss(gwi, wo, grho, gw2, np.repeat(c[None], n, axis=0))[2]
+            better = rss < best
+            best = np.where(better, rss, best)
+            theta[better] = c
+        lwi, lrho, lw2 = self._take(wi, rho, w2, self.lm_samples)
+        return self._levenberg_marquardt(lwi, wo, lrho, lw2, theta)
+
+    def _levenberg_marquardt(self, wi, wo, rho, w2, theta):
+        """Batched LM on the variable-projected residuals; texels that have converged
+        (relative RSS decrease < ``tol``, or a step that keeps failing) drop out."""
+        n, p = theta.shape
+        lam = np.full(n, 1e-2)
+        r, rss = self._residuals(wi, wo, rho, w2, theta)
+        active = np.ones(n, bool)
+        eps = 1e-4
+        for _ in range(self.n_iter):
+            a_idx = np.flatnonzero(active)
+            if a_idx.size == 0:
+                break
+            awi, awo, arho, aw2 = wi[:, a_idx], wo[a_idx], rho[:, a_idx], w2[:, a_idx]
+            th, ra = theta[a_idx], r[a_idx]
+            jac = np.empty(ra.shape + (p,))
+            for j in range(p):     # forward differences, one parameter at a time
+                t = th.copy()
+                t[:, j] += eps
+                jac[..., j] = (self._residuals(awi, awo, arho, aw2, t)[0] - ra) / eps
+            jtj = np.einsum("nmi,nmj->nij", jac, jac)
+            jtr = np.einsum("nmi,nm->ni", jac, ra)
+            diag = np.einsum("nii->ni", jtj)
+            la = lam[a_idx]
+            a = jtj + la[:, None, None] * (np.eye(p)[None] * (diag[:, :, None] + 1e-9))
+            step = -np.linalg.solve(a, jtr[..., None])[..., 0]
+            trial = self._clip(th + step)
+            r_new, rss_new = self._residuals(awi, awo, arho, aw2, trial)
+            old = rss[a_idx]
+            better = rss_new < old
+            theta[a_idx] = np.where(better[:, None], trial, th)
+            r[a_idx] = np.where(better[:, None], r_new, ra)
+            rss[a_idx] = np.where(better, rss_new, old)
+            lam[a_idx] = np.clip(np.where(better, la / 3.0, la * 4.0), 1e-7, 1e7)
+            done = (better & (old - rss_new <= self.tol * np.maximum(old, 1e-300))) | (lam[a_idx] >= 1e6)
+            active[a_idx[done]] = False
+        return theta
+
+    def fit(self, samples) -> "AnalyticBaseline":
+        """Fit every texel of ``samples`` (a :class:`fitter.samples.TexelSamples`)."""
+        wi = np.asarray(samples.wi, np.float64)
+        wo = np.asarray(samples.wo, np.float64)
+        rho = np.nan_to_num(np.asarray(samples.rho, np.float64))
+        w2, _ = _weights(samples)
+        n = wi.shape[1]
+        thetas = []
+        for a in range(0, n, self.chunk):   # bounded memory for any texel count
+            s = slice(a, a + self.chunk)
+            thetas.append(self._fit_chunk(wi[:, s], wo[s], rho[:, s], w2[:, s]))
+        theta = np.concatenate(thetas) if thetas else np.zeros((0, len(self.theta_names)))
+        albedo, ks, rss = [], [], []
+        for a in range(0, n, self.chunk):
+            s = slice(a, a + self.chunk)
+            al, k, r = self._rss(wi[:, s], wo[s], rho[:, s], w2[:, s], theta[s])
+            albedo.append(al), ks.append(k), rss.append(r)
+        self.theta_ = theta
+        self.params_ = dict(self._decode(theta), albedo=np.concatenate(albedo),
+                            ks=np.concatenate(ks))
+        self.rss_ = np.concatenate(rss)
+        self.rows_ = np.asarray(samples.rows)
+        self.cols_ = np.asarray(samples.cols)
+        return self
+
+    @classmethod
+    def merge(cls, parts: list["AnalyticBaseline"]) -> "AnalyticBaseline":
+        """One model from models fitted to disjoint chunks of texels (in order)."""
+        out = cls(parts[0].n_iter, parts[0].chunk, parts[0].grid_samples, parts[0].lm_samples, parts[0].tol)
+        out.theta_ = np.concatenate([p.theta_ for p in parts])
+        out.params_ = {k: np.concatenate([p.params_[k] for p in parts]) for k in parts[0].params_}
+        out.rss_ = np.concatenate([p.rss_ for p in parts])
+        out.rows_ = np.concatenate([p.rows_ for p in parts])
+        out.cols_ = np.concatenate([p.cols_ for p in parts])
+        return out
+
+    def specular(self, wi, wo) -> np.ndarray:
+        """The fitted lobe g (Q, N) without k_s."""
+        return self._lobe(np.asarray(wi, np.float64), np.asarray(wo, np.float64), self.params_)
+
+    def predict(self, wi, wo) -> np.ndarray:
+        """ρ (Q, N, 3) of the fitted texels for directions ``wi`` (Q, N, 3), ``wo``
+        (N, 3) or (Q, N, 3) in the texel frame; zero below the horizon."""
+        wi = np.asarray(wi, np.float64)
+        wo = np.broadcast_to(np.asarray(wo, np.float64), wi.shape)
+        g = self.specular(wi, wo)
+        up = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+        f = self.params_["albedo"][None] / np.pi + self.params_["ks"][None] * g[..., None]
+        return np.where(up[..., None], f, 0.0)
+
+    def maps(self, height: int, width: int) -> dict[str, np.ndarray]:
+        """The per-texel parameters as (H, W, ...) maps (texels not fitted: zero)."""
+        out = {}
+        for k, v in self.params_.items():
+            m = np.zeros((height, width) + v.shape[1:], np.float64)
+            m[self.rows_, self.cols_] = v
+            out[k] = m
+        return out
+
+
+def _log_alphas(n):
+    return np.linspace(np.log(0.02), np.log(0.9), n)
+
+
+class IsotropicWard(AnalyticBaseline):
+    """Isotropic Ward (1992): one roughness α per texel."""
+
+    name = "ward_iso"
+    theta_names = ("log_alpha",)
+
+    def _grid(self):
+        return _log_alphas(16)[:, None]
+
+    def _clip(self, theta):
+        return np.clip(theta, np.log(ALPHA_MIN), np.log(ALPHA_MAX))
+
+    def _decode(self, theta):
+        a = np.exp(np.clip(theta[:, 0], np.log(ALPHA_MIN), np.log(ALPHA_MAX)))
+        return {"alpha_u": a, "alpha_v": a.copy(), "angle": np.zeros_like(a)}
+
+    def _lobe(self, wi, wo, p):
+        return ward_lobe(wi, wo, p["alpha_u"], p["alpha_v"], p["angle"])
+
+
+def _anisotropic_grid(n_alpha=8, n_angle=12):
+    """(log α_u, log α_v, ψ) candidates: α_u ≥ α_v and ψ ∈ [0, π) cover every lobe
+    (swapping the axes is a quarter turn); isotropic pairs need one angle only."""
+    la = _log_alphas(n_alpha)
+    out = []
+    for i, lu in enumerate(la):
+        for lv in la[: i + 1]:
+            for psi in (np.arange(n_angle) * np.pi / n_angle if lv < lu else [0.0]):
+                out.append((lu, lv, psi))
+    return np.array(out)
+
+
+def _wrap_angle(theta, col):
+    theta = theta.copy()
+    theta[:, col] = np.mod(theta[:, col], np.pi)   # the lobes are symmetric under h → −h
+    return theta
+
+
+class AnisotropicWard(AnalyticBaseline):
+    """Anisotropic Ward (1992) with a fitted tangent rotation ψ per texel."""
+
+    name = "ward_aniso"
+    theta_names = ("log_alpha_u", "log_alpha_v", "angle")
+
+    def _grid(self):
+        return _anisotropic_grid()
+
+    def _clip(self, theta):
+        theta = theta.copy()
+        theta[:, :2] = np.clip(theta[:, :2], np.log(ALPHA_MIN), np.log(ALPHA_MAX))
+        return theta
+
+    def _decode(self, theta):
+        theta = _wrap_angle(self._clip(theta), 2)
+        return {"alpha_u": np.exp(theta[:, 0]), "alpha_v": np.exp(theta[:, 1]),
+                "angle": theta[:, 2]}
+
+    def _lobe(self, wi, wo, p):
+        return ward_lobe(wi, wo, p["alpha_u"], p["alpha_v"], p["angle"])
+
+
+class AnisotropicGGX(AnalyticBaseline):
+    """Our microfacet model (method.md §2) with an anisotropic GGX NDF turned by ψ and a
+    fitted Fresnel index η ∈ [ETA_MIN, ETA_MAX]."""
+
+    name = "ggx_aniso"
+    theta_names = ("log_alpha_u", "log_alpha_v", "angle", "log_eta_minus_1")
+
+    def _grid(self):
+        g = _anisotropic_grid()
+        return np.concatenate([g, np.full((len(g), 1), np.log(0.5))], axis=1)
+
+    def _clip(self, theta):
+        theta = theta.copy()
+        theta[:, :2] = np.clip(theta[:, :2], np.log(ALPHA_MIN), np.log(ALPHA_MAX))
+        theta[:, 3] = np.clip(theta[:, 3], np.log(ETA_MIN - 1.0), np.log(ETA_MAX - 1.0))
+        return theta
+
+    def _decode(self, theta):
+        theta = _wrap_angle(self._clip(theta), 2)
+        return {"alpha_u": np.exp(theta[:, 0]), "alpha_v": np.exp(theta[:, 1]),
+                "angle": theta[:, 2], "eta": 1.0 + np.exp(theta[:, 3])}
+
+    def _lobe(self, wi, wo, p):
+        return ggx_lobe(wi, wo, p["alpha_u"], p["alpha_v"], p["angle"], p["eta"])
+
+    def to_material(self, height: int, width: int, grid: NDFGrid = DEFAULT_GRID,
+                    log_step: float = 0.02) -> Material:
+        """A material folder (tabulated GGX) for ``tabulated_microfacet``.
+
+        Roughnesses are quantised on a log grid of step ``log_step`` (2%), and each
+        distinct (α_u, α_v) pair is tabulated once; the fitted ψ is the texel's
+        rotation. Unfitted texels get the first table and zero reflectance.
+        """
+        m = self.maps(height, width)
+        q = np.round(np.log(np.stack([m["alpha_u"], m["alpha_v"]], -1).clip(ALPHA_MIN)) / log_step)
+        keys, index = np.unique(q.reshape(-1, 2), axis=0, return_inverse=True)
+        alphas = np.exp(keys * log_step)
+        tables = np.stack([grid.tabulate(analytic.make_ndf("ggx", au, av)) for au, av in alphas])
+        return Material(grid=grid, ndf=tables, ndf_index=index.reshape(height, width),
+                        rotation=m["angle"], ks=m["ks"], eta=np.maximum(m["eta"], 1.0),
+                        albedo=np.clip(m["albedo"], 0.0, 1.0),
+                        provenance={"source": "baseline", "model": self.name,
+                                    "alpha_log_step": log_step})
+
+
+# -- Ward parameter maps: what mitsuba_plugin/ward.py renders ------------------------------
+@dataclass
+class WardMaps:
+    """Per-texel Ward parameters, the on-disk input of the ``ward`` Mitsuba BSDF.
+
+    A folder: ``ward.json`` (format, texels), ``albedo.exr`` (RGB), ``ks.exr`` (RGB ρ_s),
+    ``alpha.exr`` (channels alpha_u, alpha_v) and ``rotation.exr`` (channel angle, the
+    tangent rotation ψ about n, radians). Texel lookup as in :mod:`microfacet.material`.
+    """
+
+    albedo: np.ndarray    # (H, W, 3)
+    ks: np.ndarray        # (H, W, 3)
+    alpha_u: np.ndarray   # (H, W)
+    alpha_v: np.ndarray   # (H, W)
+    angle: np.ndarray     # (H, W)
+
+    @classmethod
+    def from_baseline(cls, model: AnalyticBaseline, height: int, width: int) -> "WardMaps":
+        m = model.maps(height, width)
+        return cls(m["albedo"], m["ks"], np.maximum(m["alpha_u"], ALPHA_MIN),
+                   np.maximum(m["alpha_v"], ALPHA_MIN), m["angle"])
+
+    def save(self, folder) -> Path:
+        folder = Path(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = folder.with_name(f".{folder.name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        h, w = self.angle.shape
+        write_exr(tmp / "albedo.exr", {"RGB": self.albedo})
+        write_exr(tmp / "ks.exr", {"RGB": self.ks})
+        write_exr(tmp / "alpha.exr", {"alpha_u": self.alpha_u, "alpha_v": self.alpha_v})
+        write_exr(tmp / "rotation.exr", {"angle": self.angle})
+        (tmp / "ward.json").write_text(json.dumps(
+            {"format": WARD_FORMAT, "version": 1, "texels": {"width": w, "height": h},
+             "brdf": "a_d/pi + ks exp(-tan^2(th_h)(cos^2 phi/au^2 + sin^2 phi/av^2)) / "
+                     "(4 pi au av sqrt(cos_i cos_o)), phi from the tangent turned by angle"},
+            indent=2) + "\n")
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+        return folder
+
+    @classmethod
+    def load(cls, folder) -> "WardMaps":
+        folder = Path(folder)
+        meta_path = folder / "ward.json"
+        if not meta_path.is_file():
+            raise FormatError(meta_path, "file is missing (not a Ward parameter folder?)")
+        try:
+            meta = json.loads(meta_path.read_text())
+            if meta.get("format") != WARD_FORMAT:
+                raise FormatError(meta_path, f"not a Ward parameter file (format {meta.get('format')!r})")
+            h, w = int(meta["texels"]["height"]), int(meta["texels"]["width"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise FormatError(meta_path, f"bad or missing field ({e})") from e
+        maps = cls(read_channel(folder / "albedo.exr", "RGB", (h, w, 3)),
+                   read_channel(folder / "ks.exr", "RGB", (h, w, 3)),
+                   read_channel(folder / "alpha.exr", "alpha_u", (h, w)),
+                   read_channel(folder / "alpha.exr", "alpha_v", (h, w)),
+                   read_channel(folder / "rotation.exr", "angle", (h, w)))
+        for name in ("albedo", "ks", "alpha_u", "alpha_v", "angle"):
+            if not np.all(np.isfinite(getattr(maps, name))):
+                raise FormatError(folder, f"{name} map contains NaN or Inf")
+        if min(maps.alpha_u.min(), maps.alpha_v.min()) <= 0:
+            raise FormatError(folder / "alpha.exr", "roughness must be positive")
+        return maps
+
+
+BASELINES = {cls.name: cls for cls in (IsotropicWard, AnisotropicWard, AnisotropicGGX)}
+
+
+def fit_baselines(samples, names=tuple(BASELINES), **kw) -> dict[str, AnalyticBaseline]:
+    """Fit each named baseline to ``samples``."""
+    return {n: BASELINES[n](**kw).fit(samples) for n in names}
+
+
+def fit_baselines_to_capture(capture, names=tuple(BASELINES), chunk: int = 4096,
+                             progress: bool = False, **kw) -> dict[str, AnalyticBaseline]:
+    """Fit each named baseline to every texel of a capture folder, reading the samples
+    chunk by chunk (:func:`fitter.samples.extract_samples`) so memory stays bounded."""
+    from microfacet.capture import Manifest
+
+    from .samples import extract_samples
+
+    manifest = Manifest.load(capture)
+    n = manifest.sample.texels[0] * manifest.sample.texels[1]
+    starts = range(0, n, chunk)
+    if progress:
+        from tqdm import tqdm
+        starts = tqdm(starts, desc="fitting baselines", unit="chunk", leave=False)
+    parts: dict[str, list] = {k: [] for k in names}
+    for a in starts:
+        s = extract_samples(capture, manifest, texels=slice(a, min(a + chunk, n)))
+        for k in names:
+            parts[k].append(BASELINES[k](**kw).fit(s))
+    return {k: BASELINES[k].merge(v) for k, v in parts.items()}

@@ -1,0 +1,343 @@
+"""The round-trip report (issue 6): metrics, pictures (matplotlib, Agg) and a static
+HTML page with a JSON file holding every number.
+
+Metrics, on linear radiance images:
+
+- PSNR = 20 log10(peak / RMSE), peak = the maximum of the ground-truth image;
+- relative RMSE = ‖test − ref‖₂ / ‖ref‖₂;
+- SSIM (scikit-image) on the tone-mapped images (``tonemap``: scaled so the
+  ground truth's 99th percentile is 1, clipped, gamma 2.2) as a perceptual metric.
+
+Pictures: image comparisons with error maps, NDF hemisphere plots (the projected disc
+x = sin θ cos φ, y = sin θ sin φ, on a log scale; unobserved bins hatched in grey),
+parameter maps (k_s, η, albedo, the anisotropy direction from the NDF's second moment,
+coverage) and a PSNR bar chart.
+"""
+from __future__ import annotations
+
+import html
+import json
+import os
+from pathlib import Path
+from string import Template
+
+import numpy as np
+
+from microfacet.exr import atomic_path
+from microfacet.grid import NDFGrid
+
+TEMPLATE = Path(__file__).with_name("report_template.html")
+
+
+# -- metrics --------------------------------------------------------------------------------
+def _masked(ref, test, mask):
+    ref, test = np.asarray(ref, np.float64), np.asarray(test, np.float64)
+    if mask is None:
+        return ref, test
+    m = np.asarray(mask, bool)
+    return ref[m], test[m]
+
+
+def psnr(ref, test, peak: float | None = None, mask=None) -> float:
+    """20 log10(peak / RMSE) in dB; peak defaults to max(ref). ∞ for identical images.
+    With ``mask`` (H, W), only those pixels count."""
+    ref, test = _masked(ref, test, mask)
+    peak = float(np.max(ref)) if peak is None else float(peak)
+    mse = float(np.mean((test - ref) ** 2))
+    if mse == 0.0:
+        return float("inf")
+    return 10.0 * np.log10(peak * peak / mse) if peak > 0 else float("-inf")
+
+
+def relative_rmse(ref, test, mask=None) -> float:
+    ref, test = _masked(ref, test, mask)
+    den = np.sqrt(np.sum(ref * ref))
+    return float(np.sqrt(np.sum((test - ref) ** 2)) / den) if den > 0 else float("inf")
+
+
+def tonemap(img, scale: float) -> np.ndarray:
+    """Display transform shared by all images of one comparison: x·scale, clip, gamma 2.2."""
+    return np.clip(np.asarray(img) * scale, 0.0, 1.0) ** (1.0 / 2.2)
+
+
+def display_scale(ref) -> float:
+    """1 / (99th percentile of the ground truth), so highlights are not all clipped."""
+    p = float(np.percentile(np.asarray(ref), 99.0))
+    return 1.0 / p if p > 0 else 1.0
+
+
+def ssim(ref, test, scale: float | None = None, mask=None) -> float | None:
+    """SSIM of the tone-mapped images (scikit-image), averaged over ``mask`` if given;
+    None when the image is too small (< 7 px)."""
+    from skimage.metrics import structural_similarity
+
+    ref, test = np.asarray(ref), np.asarray(test)
+    if min(ref.shape[:2]) < 7:
+        return None
+    s = display_scale(ref if mask is None else ref[np.asarray(mask, bool)]) if scale is None else scale
+    _, smap = structural_similarity(tonemap(ref, s), tonemap(test, s), channel_axis=-1,
+                                    data_range=1.0, full=True)
+    smap = smap.mean(-1)
+    return float(smap.mean() if mask is None else smap[np.asarray(mask, bool)].mean())
+
+
+def image_metrics(ref, test, mask=None) -> dict:
+    """PSNR, relative RMSE and SSIM of ``test`` against ``ref`` (on ``mask`` if given)."""
+    return {"psnr": psnr(ref, test, mask=mask), "rel_rmse": relative_rmse(ref, test, mask),
+            "ssim": ssim(ref, test, mask=mask)}
+
+
+def stack_metrics(refs, tests) -> dict:
+    """Per-image metrics of a stack (K, H, W, 3), averaged (PSNR averaged in dB), plus
+    the pooled PSNR over the whole stack (peak = its maximum)."""
+    per = [image_metrics(r, t) for r, t in zip(refs, tests)]
+    ss = [p["ssim"] for p in per if p["ssim"] is not None]
+    finite = [p["psnr"] for p in per if np.isfinite(p["psnr"])]
+    return {"psnr": float(np.mean(finite)) if finite else float("inf"),
+            "psnr_min": float(np.min(finite)) if finite else float("inf"),
+            "psnr_pooled": psnr(refs, tests),
+            "rel_rmse": relative_rmse(refs, tests),
+            "ssim": float(np.mean(ss)) if ss else None,
+            "images": len(per)}
+
+
+# -- NDF analysis ------------------------------------------------------------------------------
+def ndf_second_moment(grid: NDFGrid, tables) -> np.ndarray:
+    """M = ∫ D(h) (h_x, h_y)ᵀ(h_x, h_y) cos θ_h dω per table (..., 2, 2) (bin quadrature)."""
+    tables = np.asarray(tables, np.float64)
+    h = grid.centre_directions
+    w = grid.solid_angles * h[..., 2]
+    hx, hy = h[..., 0], h[..., 1]
+    wd = tables * w
+    mxx = np.sum(wd * hx * hx, axis=(-2, -1))
+    myy = np.sum(wd * hy * hy, axis=(-2, -1))
+    mxy = np.sum(wd * hx * hy, axis=(-2, -1))
+    return np.stack([np.stack([mxx, mxy], -1), np.stack([mxy, myy], -1)], -2)
+
+
+def anisotropy(grid: NDFGrid, tables) -> tuple[np.ndarray, np.ndarray]:
+    """Direction (radians in [0, π), the axis along which the NDF is widest) and strength
+    1 − λ_min/λ_max ∈ [0, 1] of each table's slope spread."""
+    m = ndf_second_moment(grid, tables)
+    mxx, myy, mxy = m[..., 0, 0], m[..., 1, 1], m[..., 0, 1]
+    angle = np.mod(0.5 * np.arctan2(2.0 * mxy, mxx - myy), np.pi)
+    tr, det = mxx + myy, mxx * myy - mxy * mxy
+    disc = np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
+    lmax, lmin = 0.5 * tr + disc, 0.5 * tr - disc
+    return angle, np.where(lmax > 0, 1.0 - lmin / np.maximum(lmax, 1e-300), 0.0)
+
+
+def material_anisotropy(material, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Per-texel anisotropy direction and strength (H, W) of a material's NDFs."""
+    angle, strength = anisotropy(material.grid, material.ndf)
+    rot = material.rotation
+    return np.mod(angle[material.ndf_index] + rot, np.pi), strength[material.ndf_index]
+
+
+def ndf_relative_l2(grid: NDFGrid, est, ref, mask=None) -> np.ndarray:
+    """‖est − ref‖ / ‖ref‖ per table, weighted by the bins' projected solid angle, over
+    ``mask`` (the bins compared) or all bins."""
+    w = grid.solid_angles * np.cos(grid.theta_centres)[:, None]
+    m = np.ones(np.shape(ref), bool) if mask is None else np.asarray(mask, bool)
+    num = np.sum(w * m * (np.asarray(est) - ref) ** 2, axis=(-2, -1))
+    den = np.sum(w * m * np.asarray(ref) ** 2, axis=(-2, -1))
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
+# -- pictures -----------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    tmp = atomic_path(path.with_suffix(".png"))
+    fig.savefig(tmp, dpi=fig.dpi, format="png", bbox_inches="tight")
+    os.replace(tmp, path)
+    _plt().close(fig)
+    return path
+
+
+def comparison_figure(path, images: dict[str, np.ndarray], reference: str, title: str,
+                      metrics: dict | None = None, error_gain: float = 4.0) -> Path:
+    """A row of tone-mapped images (reference first) and a row of |error| × gain maps."""
+    plt = _plt()
+    names = [reference] + [n for n in images if n != reference]
+    ref = images[reference]
+    s = display_scale(ref)
+    fig, ax = plt.subplots(2, len(names), figsize=(2.3 * len(names), 4.9), dpi=90, squeeze=False)
+    for j, n in enumerate(names):
+        ax[0, j].imshow(tonemap(images[n], s), interpolation="nearest")
+        lab = n
+        if metrics and n in metrics:
+            lab += f"\n{metrics[n]['psnr']:.1f} dB"
+        ax[0, j].set_title(lab, fontsize=9)
+        err = np.abs(images[n] - ref).mean(-1) * s
+        ax[1, j].imshow(err, cmap="inferno", vmin=0.0, vmax=1.0 / error_gain, interpolation="nearest")
+        ax[1, j].set_title("|error|" if n != reference else f"error scale: ×{error_gain:g}", fontsize=8)
+        for a in ax[:, j]:
+            a.set_xticks([]), a.set_yticks([])
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def ndf_disc(grid: NDFGrid, table, n: int = 129) -> np.ndarray:
+    """The NDF on the projected disc (x, y) = (sin θ cos φ, sin θ sin φ); NaN outside."""
+    x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
+    r2 = x * x + y * y
+    z = np.sqrt(np.clip(1.0 - r2, 0.0, 1.0))
+    h = np.stack([x, y, z], -1)
+    d = grid.evaluate(np.asarray(table, np.float64), h)
+    return np.where(r2 < 1.0, d, np.nan)
+
+
+def ndf_figure(path, grid: NDFGrid, rows: list[tuple[str, dict]], title: str) -> Path:
+    """NDF hemisphere plots. ``rows``: (texel label, {panel title: (table, hatched mask
+    or None)}); all panels of a row share one log colour scale over three decades, whose
+    top is the first panel's maximum (the ground truth where there is one), so a
+    spurious spike elsewhere saturates instead of darkening the row."""
+    plt = _plt()
+    ncol = max(len(p) for _, p in rows)
+    fig, ax = plt.subplots(len(rows), ncol, figsize=(2.4 * ncol, 2.4 * len(rows)), dpi=90,
+                           squeeze=False)
+    for i, (label, panels) in enumerate(rows):
+        vals = [ndf_disc(grid, t) for t, _ in panels.values()]
+        top = float(np.nanmax(vals[0]))
+        top = top if top > 0 else max(float(np.nanmax(v)) for v in vals)
+        lo = top * 1e-3
+        for j, ((name, (table, unobserved)), v) in enumerate(zip(panels.items(), vals)):
+            a = ax[i, j]
+            a.imshow(np.log10(np.clip(v, lo, top)), cmap="viridis", vmin=np.log10(lo),
+                     vmax=np.log10(top), origin="lower", extent=(-1, 1, -1, 1))
+            if unobserved is not None:
+                m = ndf_disc(grid, np.asarray(unobserved, np.float64))
+                a.contourf(np.linspace(-1, 1, m.shape[1]), np.linspace(-1, 1, m.shape[0]),
+                           np.nan_to_num(m), levels=[0.5, 1.5], colors="none", hatches=["///"])
+                a.contour(np.linspace(-1, 1, m.shape[1]), np.linspace(-1, 1, m.shape[0]),
+                          np.nan_to_num(m), levels=[0.5], colors="white", linewidths=0.8)
+            a.set_title(f"{label}: {name}" if j == 0 else name, fontsize=8)
+            a.set_xticks([]), a.set_yticks([])
+        for j in range(len(panels), ncol):
+            ax[i, j].axis("off")
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def maps_figure(path, materials: dict, title: str) -> Path:
+    """k_s, η, albedo, anisotropy direction (hue = angle, brightness = strength) and
+    coverage per material (one row each)."""
+    plt = _plt()
+    from matplotlib.colors import hsv_to_rgb
+
+    cols = ["k_s", "η", "albedo", "anisotropy direction", "coverage"]
+    fig, ax = plt.subplots(len(materials), len(cols), figsize=(2.5 * len(cols), 2.5 * len(materials)),
+                           dpi=90, squeeze=False)
+    ks_top = max(float(np.max(m.ks)) for m in materials.values()) or 1.0
+    eta_lo = min(float(np.min(m.eta)) for m in materials.values())
+    eta_hi = max(float(np.max(m.eta)) for m in materials.values())
+    for i, (name, m) in enumerate(materials.items()):
+        angle, strength = material_anisotropy(m)
+        hsv = np.stack([angle / np.pi, np.ones_like(angle), np.clip(strength / 0.25, 0, 1)], -1)
+        panels = [(np.clip(m.ks / ks_top, 0, 1), None, None),
+                  (m.eta, "magma", (eta_lo, max(eta_hi, eta_lo + 1e-3))),
+                  (np.clip(m.albedo, 0, 1) ** (1 / 2.2), None, None),
+                  (hsv_to_rgb(hsv), None, None),
+                  (m.coverage, "gray", (0.0, 1.0))]
+        for j, (img, cmap, lim) in enumerate(panels):
+            a = ax[i, j]
+            im = a.imshow(img, cmap=cmap, vmin=None if lim is None else lim[0],
+                          vmax=None if lim is None else lim[1], interpolation="nearest")
+            if cmap is not None:
+                fig.colorbar(im, ax=a, fraction=0.046, pad=0.04)
+            a.set_title(f"{name}: {cols[j]}" if j == 0 else cols[j], fontsize=8)
+            a.set_xticks([]), a.set_yticks([])
+    fig.suptitle(title + f"  (k_s shown ÷ {ks_top:.3g}; direction hue 0→π, dark = isotropic)",
+                 fontsize=9)
+    return _save(fig, path)
+
+
+def psnr_bar_figure(path, table: dict[str, dict[str, float]], title: str) -> Path:
+    """Grouped bars: one group per comparison (rows of ``table``), one bar per method."""
+    plt = _plt()
+    groups = list(table)
+    methods = list(dict.fromkeys(m for g in groups for m in table[g]))
+    fig, ax = plt.subplots(figsize=(1.2 + 1.3 * len(groups), 3.2), dpi=90)
+    width = 0.8 / max(len(methods), 1)
+    for k, m in enumerate(methods):
+        v = [min(table[g].get(m, np.nan), 99.0) for g in groups]
+        ax.bar(np.arange(len(groups)) + (k - (len(methods) - 1) / 2) * width, v, width, label=m)
+    ax.set_xticks(np.arange(len(groups)), groups, rotation=20, fontsize=8)
+    ax.set_ylabel("PSNR (dB)")
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(title, fontsize=10)
+    return _save(fig, path)
+
+
+# -- the page ------------------------------------------------------------------------------------
+def _fmt(v):
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return "∞" if v == float("inf") else f"{v:.4g}" if abs(v) < 1 else f"{v:.2f}"
+    return html.escape(str(v))
+
+
+def html_table(rows: dict[str, dict], columns: list[str], best: str | None = None,
+               higher_is_better: bool = True) -> str:
+    """An HTML table; with ``best``, the best value of that column is in bold."""
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in [""] + columns)
+    body = []
+    for name, r in rows.items():
+        cells = []
+        for c in columns:
+            v = r.get(c)
+            cells.append(f"<td>{_fmt(v)}</td>")
+        body.append(f"<tr><th>{html.escape(name)}</th>{''.join(cells)}</tr>")
+    return f"<table><tr>{head}</tr>{''.join(body)}</table>"
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if np.isfinite(x) else ("inf" if x > 0 else "-inf" if x < 0 else None)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def write_json(path, data: dict) -> Path:
+    path = Path(path)
+    tmp = atomic_path(path)
+    tmp.write_text(json.dumps(_json_safe(data), indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def write_html(folder, title: str, sections: list[tuple[str, str, list[tuple[str, str]]]]) -> Path:
+    """``index.html`` in ``folder``: sections of (heading, html text, [(png, caption)])."""
+    folder = Path(folder)
+    parts = []
+    for heading, text, figures in sections:
+        figs = "".join(f'<figure><img src="{html.escape(str(Path(p).relative_to(folder)))}" '
+                       f'alt="{html.escape(c)}"><figcaption>{html.escape(c)}</figcaption></figure>'
+                       for p, c in figures)
+        parts.append(f"<section><h2>{html.escape(heading)}</h2>{text}{figs}</section>")
+    page = Template(TEMPLATE.read_text()).substitute(title=html.escape(title), body="\n".join(parts))
+    path = folder / "index.html"
+    tmp = atomic_path(path)
+    tmp.write_text(page)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,93 @@
+"""``fit-material roundtrip GT -o DIR`` and ``fit-material demo [-o DIR]``.
+
+The round trip (:mod:`fitter.roundtrip`): simulated capture of a known ground truth, the
+fit, the analytic baselines, held-out lights and novel views, and a report in DIR
+(index.html, report.json, figures/). ``demo`` runs it on the embedded default ground
+truth (``scenes/default_gt.json``, a procedural anisotropic satin) with settings sized
+for a few minutes on two cores, and prints the summary table.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+from .roundtrip import DEFAULT_GT, RoundTripConfig, format_table, run_roundtrip
+
+#: The demo's rig: the default rig with a coarser gantry step and a smaller camera, and
+#: the demo's texel grid, so capture + fit + renders take a few minutes on 2 cores.
+DEMO_RIG = {"gantry": {"step_mm": 10.0}, "camera": {"width": 192, "height": 144}}
+DEMO_TEXELS = (24, 24)
+
+
+def _common(f):
+    opts = [
+        click.option("--geometry", type=click.Choice(["rig", "reference"]), default="rig", show_default=True,
+                     help="capture geometry: the rig file's, or the fitter's reference geometry "
+                          "(a 1 cm sample under 20 x 20 lights)"),
+        click.option("--rig", type=click.Path(dir_okay=False), default=None,
+                     help="rig description file (default scenes/rig.json)"),
+        click.option("--capture", type=click.Choice(["mitsuba", "closed-form"]), default="mitsuba",
+                     show_default=True, help="simulate the capture with Mitsuba through the rig's simulated camera "
+                                             "or in closed form (exact, numpy)"),
+        click.option("--noise", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+                     help="relative sensor noise of the simulated capture"),
+        click.option("--lobes", type=click.IntRange(1, 4), default=2, show_default=True,
+                     help="GGX lobes of the fitter's shape prior (as fit --lobes)"),
+        click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
+                     help="hold out every k-th light from the fit"),
+        click.option("--resolution", type=click.IntRange(min=8), default=128, show_default=True,
+                     help="novel-view image size (pixels)"),
+        click.option("--spp", type=click.IntRange(min=1), default=64, show_default=True),
+        click.option("--no-render", is_flag=True, help="skip the Mitsuba novel views"),
+        click.option("--quiet", is_flag=True, help="no progress output"),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _run(gt, out, config: RoundTripConfig) -> dict:
+    t0 = time.perf_counter()
+    summary = run_roundtrip(gt, out, config)
+    click.echo("")
+    click.echo(f"PSNR (dB) against the ground truth ({summary['ground_truth_name']}):")
+    click.echo(format_table(summary["psnr_table"]))
+    click.echo("")
+    click.echo(f"report: {Path(out) / 'index.html'}  ({time.perf_counter() - t0:.0f} s)")
+    return summary
+
+
+@click.command()
+@click.argument("gt", type=click.Path(exists=True))
+@click.option("-o", "--output", "out", required=True, type=click.Path(file_okay=False),
+              help="output folder for the capture, the fits and the report")
+@click.option("--texels", type=(int, int), default=None, metavar="W H",
+              help="texel grid (for a Mitsuba BSDF ground truth; default: the rig's)")
+@_common
+def roundtrip(gt, out, texels, geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, no_render, quiet):
+    """Capture GT in simulation, fit it, compare with the baselines and write a report.
+
+    GT is a material folder, a material recipe (.json, as scenes/default_gt.json), a
+    Mitsuba BSDF file such as an RGL measured material (.bsdf, rendered with Mitsuba's
+    `measured`) or a Mitsuba XML file holding one <bsdf>.
+    """
+    cfg = RoundTripConfig(geometry=geometry, rig=rig, texels=tuple(texels) if texels else None, capture=capture,
+                          noise=noise, lobes=lobes, heldout_every=heldout_every, resolution=resolution, spp=spp,
+                          render=not no_render, progress=not quiet)
+    _run(gt, out, cfg)
+
+
+@click.command()
+@click.option("-o", "--output", "out", default="out/demo", show_default=True,
+              type=click.Path(file_okay=False))
+@_common
+def demo(out, geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, no_render, quiet):
+    """The round trip on the embedded default ground truth (a procedural anisotropic
+    satin, scenes/default_gt.json), sized for a few minutes on 2 cores."""
+    cfg = RoundTripConfig(geometry=geometry, rig=rig, rig_overrides=DEMO_RIG if rig is None else {},
+                          texels=DEMO_TEXELS, capture=capture,
+                          noise=noise, lobes=lobes, heldout_every=heldout_every, resolution=resolution, spp=spp,
+                          render=not no_render, progress=not quiet)
+    _run(str(DEFAULT_GT), out, cfg)

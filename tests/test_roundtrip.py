@@ -1,0 +1,146 @@
+"""The round trip (fitter.roundtrip), its commands and the render command."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from fitter.cli import cli, main
+from fitter.novel_views import scene_xml, write_scene_assets
+from fitter.roundtrip import (DEFAULT_GT, FIT, GroundTruth, RoundTripConfig, closed_form_capture,
+                              load_ground_truth, mitsuba_brdf, mitsuba_capture, rig_manifest,
+                              split_lights)
+from fitter.samples import extract_samples
+from microfacet.exr import FormatError, read_channel
+from microfacet.procedural import tabulate_material
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_RIG = {"gantry": {"step_mm": 20.0}, "camera": {"width": 96, "height": 72}}
+
+
+def _tiny_rig_file(tmp_path, texels=(8, 8)) -> Path:
+    rig = json.loads((ROOT / "scenes" / "rig.json").read_text())
+    for k, v in TINY_RIG.items():
+        rig[k].update(v)
+    rig["sample"]["texels"] = list(texels)
+    path = tmp_path / "tiny_rig.json"
+    path.write_text(json.dumps(rig))
+    return path
+
+
+def test_split_lights_holds_out_every_kth():
+    m = rig_manifest(RoundTripConfig(rig_overrides=TINY_RIG), (4, 4))
+    fit, held = split_lights(m, 5)
+    names = [im.file for im in m.images]
+    f, h = {im.file for im in fit.images}, {im.file for im in held.images}
+    assert not f & h and f | h == set(names)
+    assert len(h) == len(names[2::5])
+    assert fit.camera is m.camera and held.sample.texels == (4, 4)
+
+
+def test_mitsuba_brdf_conventions():
+    """f from a Mitsuba BSDF: a Lambertian gives ρ/π; below the horizon 0."""
+    wi = np.array([[[0.0, 0.6, 0.8], [0.3, 0.0, -0.95]]])
+    wo = np.array([[0.0, -0.6, 0.8], [0.0, 0.0, 1.0]])
+    f = mitsuba_brdf({"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.2, 0.4, 0.6]}},
+                     wi / np.linalg.norm(wi, axis=-1, keepdims=True), wo)
+    assert np.allclose(f[0, 0], np.array([0.2, 0.4, 0.6]) / np.pi, rtol=1e-5)
+    assert np.allclose(f[0, 1], 0.0)
+
+
+def test_closed_form_capture_of_a_mitsuba_bsdf_equals_the_rig_render(tmp_path):
+    """The closed-form capture (Mitsuba's eval at the texel-centre rays) and the rig's
+    Mitsuba-rendered capture agree for an anisotropic rough conductor: the directions,
+    cosines and 1/r² are the same on both paths."""
+    cfg = RoundTripConfig(rig_overrides={"gantry": {"step_mm": 40.0}, "camera": {"width": 64, "height": 48}})
+    m, _ = split_lights(rig_manifest(cfg, (4, 4)), 5)
+    gt = GroundTruth("conductor", "test", mitsuba={"type": "roughconductor", "alpha_u": 0.1,
+                                                   "alpha_v": 0.3, "distribution": "ggx"})
+    closed_form_capture(tmp_path / "a", m, gt)
+    mitsuba_capture(tmp_path / "b", m, gt, RoundTripConfig(progress=False))
+    a, b = extract_samples(tmp_path / "a"), extract_samples(tmp_path / "b")
+    ok = a.valid & b.valid
+    assert ok.mean() > 0.9
+    assert np.abs(a.rho - b.rho)[ok].max() <= 1e-3 * np.abs(b.rho[ok]).max()
+
+
+def test_ground_truth_kinds_and_errors(tmp_path):
+    gt = load_ground_truth(DEFAULT_GT, tmp_path / "g", texels=(4, 4))
+    assert gt.material.width == 4 and (tmp_path / "g" / "material" / "material.json").is_file()
+    again = load_ground_truth(tmp_path / "g" / "material", tmp_path / "h")
+    assert np.allclose(again.material.ndf, gt.material.ndf)
+    with pytest.raises(FormatError, match="not found"):
+        load_ground_truth(tmp_path / "missing.json", tmp_path / "x")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"ndf": "nonsense"}')
+    with pytest.raises(FormatError, match="bad.json.*recipe"):
+        load_ground_truth(bad, tmp_path / "x")
+    (tmp_path / "thing.txt").write_text("?")
+    with pytest.raises(FormatError, match="unknown ground-truth kind"):
+        load_ground_truth(tmp_path / "thing.txt", tmp_path / "x")
+
+
+def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
+    """The whole round trip on a tiny noise-free anisotropic satin (issue 6, must-show 2),
+    in the fitter's reference geometry with the closed-form capture: held-out lights
+    reach ≥ 40 dB with the tabulated fit and it beats every baseline there; the report,
+    its JSON and its pictures are written."""
+    out = tmp_path / "rt"
+    res = CliRunner().invoke(cli, ["roundtrip", str(DEFAULT_GT), "-o", str(out), "--texels", "8", "8",
+                                   "--geometry", "reference", "--capture", "closed-form",
+                                   "--resolution", "32", "--spp", "4", "--quiet"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "PSNR (dB)" in res.output and "tabulated" in res.output
+    rep = json.loads((out / "report.json").read_text())
+    held = rep["held_out_lights"]
+    assert held[FIT]["psnr"] >= 40.0
+    for name in ("Ward iso", "Ward aniso", "GGX aniso"):
+        assert held[FIT]["psnr"] > held[name]["psnr"] + 3.0, name
+    assert set(rep["views"]) == {"sphere / envmap", "sphere / point", "cloth / envmap", "cloth / point"}
+    html = (out / "index.html").read_text()
+    for png in ["figures/ndf_texels.png", "figures/maps.png", "figures/psnr.png",
+                "figures/view_sphere_envmap.png"]:
+        assert (out / png).stat().st_size > 5000 and png in html
+    assert (out / "scenes" / "sphere_point_tabulated.xml").is_file()
+    assert rep["ndf_errors"]["observed_bins"] < 0.1
+
+
+def test_roundtrip_through_the_rig(tmp_path):
+    """The rig's geometry and its Mitsuba-simulated capture, end to end on a tiny rig
+    (no renders): the tabulated fit beats every baseline under the held-out lights."""
+    out = tmp_path / "rt"
+    res = CliRunner().invoke(cli, ["roundtrip", str(DEFAULT_GT), "-o", str(out), "--texels", "8", "8",
+                                   "--rig", str(_tiny_rig_file(tmp_path)), "--no-render", "--quiet"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    rep = json.loads((out / "report.json").read_text())
+    held = rep["held_out_lights"]
+    assert rep["lights"] == {"fit": 288, "held_out": 72}
+    for name in ("Ward iso", "Ward aniso", "GGX aniso"):
+        assert held[FIT]["psnr"] > held[name]["psnr"] + 3.0, name
+
+
+def test_render_command(tmp_path, capsys):
+    """``fit-material render`` renders a scene written for a material, to EXR and PNG;
+    a broken scene is a one-line error naming the file, exit status 2."""
+    mat = tabulate_material("ggx", 0.1, 0.3, ks=0.5, albedo=(0.2, 0.1, 0.1), texels=(2, 2))
+    mat.save(tmp_path / "mat")
+    assets = write_scene_assets(tmp_path / "scene")
+    xml = scene_xml(tmp_path / "scene" / "s.xml", assets["sphere"], "point",
+                    {"type": "tabulated_microfacet", "filename": str(tmp_path / "mat")},
+                    resolution=24, spp=4)
+    res = CliRunner().invoke(cli, ["render", str(xml), "-o", str(tmp_path / "img.exr")],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    img = read_channel(tmp_path / "img.exr", "RGB")
+    assert img.shape == (24, 24, 3) and np.isfinite(img).all() and img.max() > 0.05
+    assert (tmp_path / "img.png").stat().st_size > 100
+    broken = tmp_path / "broken.xml"
+    broken.write_text("<scene version='3.0.0'><shape type='nosuchshape'/></scene>")
+    with pytest.raises(SystemExit) as e:
+        main(["render", str(broken), "-o", str(tmp_path / "x")])
+    assert e.value.code == 2
+    assert "broken.xml" in capsys.readouterr().err
