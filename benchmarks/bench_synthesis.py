@@ -1,0 +1,116 @@
+"""Benchmark of example-based microfacet synthesis (method.md §6, issue 5).
+
+For each size N = W × W texels: a concentric brushed-metal ground truth is observed with
+the reference single-view geometry (4 cm sample), written to .npy memory maps on disk
+(T × 3072 float32, as the fitter hands it over), and completed by the accelerated
+search with outputs memory-mapped in a work folder. Each size runs in its own process,
+so its peak resident memory (ru_maxrss; it includes the pages of the memory maps that
+were resident) is its own. Prints a table and the growth exponent of the wall time
+between successive sizes (log t₂/t₁ / log N₂/N₁; N log N doubling N gives ≈ 1.0–1.1).
+
+    .venv/bin/python benchmarks/bench_synthesis.py 128 256 512 800 [--workdir DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def run_one(width: int, folder: Path) -> dict:
+    import numpy as np
+
+    from fitter.synthesis import synthesize
+    from fitter.synthesis_testdata import default_manifest, partial_capture, relative_l2
+    from microfacet.grid import DEFAULT_GRID as G
+    from microfacet.procedural import tabulate_material
+
+    n = width * width
+    folder.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    mat = tabulate_material(ndf="ggx", alpha_u=0.08, alpha_v=0.35, pattern="concentric",
+                            texels=(width, width), grid=G)
+    out = {"truth": None,
+           "tables": np.lib.format.open_memmap(folder / "tables.npy", "w+", np.float32, (n,) + G.shape),
+           "observed": np.lib.format.open_memmap(folder / "observed.npy", "w+", bool, (n,) + G.shape)}
+    partial_capture(mat, default_manifest((width, width), 0.04), noise=0.01,
+                    scale_range=(0.5, 2.0), seed=1, out=out)
+    for a in out.values():
+        if a is not None:
+            a.flush()
+    t_gen = time.perf_counter() - t0
+    del out
+    tables = np.load(folder / "tables.npy", mmap_mode="r")
+    observed = np.load(folder / "observed.npy", mmap_mode="r")
+    t1 = time.perf_counter()
+    res = synthesize(G, tables, observed, progress=False, workdir=folder / "work")
+    wall = time.perf_counter() - t1
+    # error on a sample of texels (the truth is regenerated for those only)
+    idx = np.sort(np.random.default_rng(0).choice(n, min(n, 4096), replace=False))
+    rows, cols = np.divmod(idx, width)
+    scale = np.random.default_rng(1).uniform(0.5, 2.0, size=n).astype(np.float32)[idx]
+    truth = mat.texel_ndfs(rows, cols).astype(np.float32) * scale[:, None, None]
+    err = relative_l2(np.asarray(res.tables[idx]), truth, ~np.asarray(observed[idx]))
+    s = res.stats
+    return {"width": width, "texels": n, "wall_s": wall, "generate_s": t_gen,
+            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+            "error_unobserved": err, "clusters": s.get("clusters"),
+            "distance_evaluations": s["distance_evaluations"],
+            "brute_equivalent": n * (n - 1) * max(s.get("rounds", 1), 1),
+            "complete": s["complete_fraction"], "confidence": s["confidence_mean"],
+            "t_cluster": s.get("time_cluster_s"), "t_reps": s.get("time_representatives_s"),
+            "t_texels": s.get("time_texels_s")}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("widths", nargs="*", type=int, default=[128, 256])
+    ap.add_argument("--workdir", default=None)
+    ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    base = Path(args.workdir or tempfile.mkdtemp(prefix="bench_synthesis_"))
+    if args.child is not None:
+        print(json.dumps(run_one(args.child, base / f"w{args.child}")))
+        return
+    rows = []
+    try:
+        for w in args.widths:
+            p = subprocess.run([sys.executable, __file__, "--child", str(w), "--workdir", str(base)],
+                               capture_output=True, text=True)
+            if p.returncode != 0:
+                print(p.stderr[-3000:], file=sys.stderr)
+                break
+            rows.append(json.loads(p.stdout.strip().splitlines()[-1]))
+            shutil.rmtree(base / f"w{w}", ignore_errors=True)
+            r = rows[-1]
+            print(f"{r['width']}² done: {r['wall_s']:.1f} s", file=sys.stderr, flush=True)
+    finally:
+        if args.workdir is None:
+            shutil.rmtree(base, ignore_errors=True)
+    print(f"{'texels':>10} {'wall s':>8} {'peak GB':>8} {'exponent':>8} {'clusters':>8} "
+          f"{'dist.evals':>11} {'brute/acc':>10} {'err unobs':>9} {'complete':>8} "
+          f"{'t clus/reps/texels s':>22}")
+    for i, r in enumerate(rows):
+        expo = ""
+        if i:
+            q = rows[i - 1]
+            expo = f"{math.log(r['wall_s'] / q['wall_s']) / math.log(r['texels'] / q['texels']):.2f}"
+        print(f"{r['width']:>5}²{r['texels']:>5} {r['wall_s']:>8.1f} {r['peak_rss_gb']:>8.2f} "
+              f"{expo:>8} {r['clusters']:>8} {r['distance_evaluations']:>11.3g} "
+              f"{r['brute_equivalent'] / r['distance_evaluations']:>10.3g} "
+              f"{r['error_unobserved']:>9.3f} {r['complete']:>8.2f} "
+              f"{r['t_cluster']:>7.1f}/{r['t_reps']:.1f}/{r['t_texels']:.1f}")
+
+
+if __name__ == "__main__":
+    main()
