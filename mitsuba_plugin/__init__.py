@@ -44,10 +44,12 @@ def set_variant(name: str | None = None) -> str:
         raise RuntimeError(llvm._advice())
     mi.set_variant(name)
     # The BSDF class derives from this variant's mi.BSDF: (re)define it now.
-    for name in ("bsdf", "ward"):  # tabulated_microfacet, and the Ward baseline
+    # the shared base first, then tabulated_microfacet and the Ward baseline
+    for name in ("texel_bsdf", "bsdf", "ward"):
         module = sys.modules.get(f"{__name__}.{name}")
         module = importlib.reload(module) if module else importlib.import_module(f"{__name__}.{name}")
-        module.register()
+        if hasattr(module, "register"):
+            module.register()
     return name
 
 

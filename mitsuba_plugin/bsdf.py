@@ -25,10 +25,9 @@ from microfacet import ops
 from microfacet.material import Material
 from microfacet.tables import SIGMA_GRID, alias_tables, bin_masses, sigma_tables
 
+from .texel_bsdf import TexelMixtureBSDF, opaque_float, specular_weight
+
 PLUGIN_NAME = "tabulated_microfacet"
-Flags = mi.BSDFFlags
-GLOSSY = Flags.GlossyReflection | Flags.FrontSide | Flags.Anisotropic | Flags.SpatiallyVarying
-DIFFUSE = Flags.DiffuseReflection | Flags.FrontSide | Flags.SpatiallyVarying
 
 
 class DrJitOps:
@@ -52,12 +51,6 @@ class DrJitOps:
 DR = DrJitOps()
 
 
-def _opaque_float(values) -> mi.Float:
-    a = mi.Float(np.ascontiguousarray(values, dtype=np.float32).ravel())
-    dr.make_opaque(a)
-    return a
-
-
 def _opaque_tensor(values) -> mi.TensorXf:
     values = np.ascontiguousarray(values, dtype=np.float32)
     t = mi.TensorXf(values.ravel(), values.shape)
@@ -65,7 +58,7 @@ def _opaque_tensor(values) -> mi.TensorXf:
     return t
 
 
-class TabulatedMicrofacet(mi.BSDF):
+class TabulatedMicrofacet(TexelMixtureBSDF):
     """Per-texel tabulated microfacet BSDF read from a material folder."""
 
     def __init__(self, props: mi.Properties):
@@ -75,8 +68,7 @@ class TabulatedMicrofacet(mi.BSDF):
         path = Path(str(mi.file_resolver().resolve(str(props["filename"]))))
         self.filename = path
         self.set_material(Material.load(path))
-        self.m_components = [GLOSSY, DIFFUSE]
-        self.m_flags = GLOSSY | DIFFUSE
+        self._init_flags()
 
     # -- material data ----------------------------------------------------------------
     def set_material(self, material: Material) -> None:
@@ -91,43 +83,28 @@ class TabulatedMicrofacet(mi.BSDF):
         self.rotation = _opaque_tensor(material.rotation)
         self.ndf_index = mi.UInt32(material.ndf_index.astype(np.uint32).ravel())
         dr.make_opaque(self.ndf_index)
-        self.width = dr.opaque(mi.UInt32, material.width)
-        self.height = dr.opaque(mi.UInt32, material.height)
-        self.width_f = dr.opaque(mi.Float, material.width)
-        self.height_f = dr.opaque(mi.Float, material.height)
-        self.bin_solid_angle = _opaque_float(g.solid_angles)
-        self.ring_cos = _opaque_float(np.cos(g.theta_edges))
+        self._set_texel_grid(material.width, material.height)
+        self.bin_solid_angle = opaque_float(g.solid_angles)
+        self.ring_cos = opaque_float(np.cos(g.theta_edges))
         self._update_tables()
         self._update_mixture()
 
     def _update_tables(self) -> None:
         """σ tables and the sampling CDF, derived from the NDF tables (method.md §3)."""
         ndf = np.asarray(self.ndf.numpy(), dtype=np.float64)
-        self.sigma = _opaque_float(sigma_tables(self.grid, ndf, SIGMA_GRID))
+        self.sigma = opaque_float(sigma_tables(self.grid, ndf, SIGMA_GRID))
         pmf = bin_masses(self.grid, ndf)
         prob, alias = alias_tables(pmf)
-        self.pmf = _opaque_float(pmf)
-        self.alias_prob = _opaque_float(prob)
+        self.pmf = opaque_float(pmf)
+        self.alias_prob = opaque_float(prob)
         self.alias_index = mi.UInt32(alias.astype(np.uint32).ravel())
         dr.make_opaque(self.alias_index)
 
     def _update_mixture(self) -> None:
         """Per-texel probability of sampling the specular lobe, from k_s and albedo."""
-        lum = np.array([0.2126, 0.7152, 0.0722])
-        s = np.asarray(self.ks.numpy()) @ lum
-        d = np.asarray(self.albedo.numpy()) @ lum
-        w = np.where(s + d > 0, s / np.maximum(s + d, 1e-12), 1.0)
-        self.spec_weight = _opaque_float(w)
+        self.spec_weight = opaque_float(specular_weight(self.ks.numpy(), self.albedo.numpy()))
 
     # -- lookups ------------------------------------------------------------------------
-    def _texel(self, uv: mi.Point2f) -> mi.UInt32:
-        """Nearest texel of uv, repeating outside [0, 1)²."""
-        u = uv.x - dr.floor(uv.x)
-        v = uv.y - dr.floor(uv.y)
-        col = dr.minimum(mi.UInt32(u * self.width_f), self.width - 1)
-        row = dr.minimum(mi.UInt32(v * self.height_f), self.height - 1)
-        return row * self.width + col
-
     def _lookup(self, table, grid, table_index, v: mi.Vector3f, active) -> mi.Float:
         """Bilinear value of table ``table_index`` at direction v (canonical frame)."""
         fu, fv = ops.grid_coords(DR, v.x, v.y, v.z, grid.n_theta, grid.n_phi, grid.warp_exponent)
@@ -146,24 +123,6 @@ class TabulatedMicrofacet(mi.BSDF):
             albedo=dr.gather(mi.Color3f, self.albedo.array, t, active),
             eta=dr.gather(mi.Float, self.eta.array, t, active),
             spec_weight=dr.gather(mi.Float, self.spec_weight, t, active))
-
-    @staticmethod
-    def _to_canonical(p, v):
-        """R_z(−angle) v: from the shading frame into the table's frame."""
-        c, s = p["cos_rot"], p["sin_rot"]
-        return mi.Vector3f(c * v.x + s * v.y, c * v.y - s * v.x, v.z)
-
-    @staticmethod
-    def _from_canonical(p, v):
-        c, s = p["cos_rot"], p["sin_rot"]
-        return mi.Vector3f(c * v.x - s * v.y, s * v.x + c * v.y, v.z)
-
-    def _lobe_weight(self, ctx, p):
-        has_spec = ctx.is_enabled(Flags.GlossyReflection, 0)
-        has_diff = ctx.is_enabled(Flags.DiffuseReflection, 1)
-        if has_spec and has_diff:
-            return p["spec_weight"], True, True
-        return mi.Float(1.0 if has_spec else 0.0), has_spec, has_diff
 
     # -- the BSDF interface --------------------------------------------------------------
     def _eval_and_pdf(self, ctx, si, wo, active):
@@ -191,18 +150,8 @@ class TabulatedMicrofacet(mi.BSDF):
         b = mi.UInt32(ops.bin_index(DR, hc.x, hc.y, hc.z, g.n_theta, g.n_phi, g.warp_exponent))
         pdf_h = (dr.gather(mi.Float, self.pmf, p["index"] * g.size + b, active)
                  / dr.gather(mi.Float, self.bin_solid_angle, b, active))
-        pdf_spec = pdf_h / (4.0 * dr.abs(dr.dot(wo, h)))
-        pdf = w_spec * pdf_spec + (1.0 - w_spec) * mi.warp.square_to_cosine_hemisphere_pdf(wo)
+        pdf = self._mixture_pdf(w_spec, pdf_h, wo, h)
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
-
-    def eval(self, ctx, si, wo, active=True):
-        return self._eval_and_pdf(ctx, si, wo, active)[0]
-
-    def pdf(self, ctx, si, wo, active=True):
-        return self._eval_and_pdf(ctx, si, wo, active)[1]
-
-    def eval_pdf(self, ctx, si, wo, active=True):
-        return self._eval_and_pdf(ctx, si, wo, active)
 
     def _sample_half_vector(self, p, u, sample2, active):
         """A bin by the texel's alias table, then a direction uniform in solid angle
@@ -220,31 +169,6 @@ class TabulatedMicrofacet(mi.BSDF):
         sin_t = dr.safe_sqrt(1.0 - cos_t * cos_t)
         sin_p, cos_p = dr.sincos((mi.Float(col) + sample2.y) * (2.0 * math.pi / g.n_phi))
         return self._from_canonical(p, mi.Vector3f(sin_t * cos_p, sin_t * sin_p, cos_t))
-
-    def sample(self, ctx, si, sample1, sample2, active=True):
-        bs = dr.zeros(mi.BSDFSample3f)
-        active = active & (mi.Frame3f.cos_theta(si.wi) > 0)
-        p = self._texel_params(si, active)
-        w_spec, has_spec, has_diff = self._lobe_weight(ctx, p)
-        if not (has_spec or has_diff):
-            return bs, mi.Color3f(0.0)
-
-        pick_spec = sample1 < w_spec
-        u = dr.select(pick_spec, sample1 / dr.maximum(w_spec, 1e-12),
-                      (sample1 - w_spec) / dr.maximum(1.0 - w_spec, 1e-12))
-        h = self._sample_half_vector(p, dr.minimum(u, 0.99999994), sample2, active & pick_spec)
-        wo = dr.select(pick_spec, mi.reflect(si.wi, h),
-                       mi.warp.square_to_cosine_hemisphere(sample2))
-
-        value, pdf = self._eval_and_pdf(ctx, si, wo, active)
-        active &= pdf > 0
-        bs.wo = wo
-        bs.pdf = pdf
-        bs.eta = 1.0
-        bs.sampled_component = dr.select(pick_spec, mi.UInt32(0), mi.UInt32(1))
-        bs.sampled_type = dr.select(pick_spec, mi.UInt32(+Flags.GlossyReflection),
-                                    mi.UInt32(+Flags.DiffuseReflection))
-        return bs, dr.select(active, value / pdf, 0.0)
 
     # -- parameters ---------------------------------------------------------------------
     def traverse(self, callback):
