@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from microfacet import analytic, ops
-from microfacet.exr import FormatError, read_channel, write_exr
+from microfacet.exr import FormatError, read_channel, replace_folder, write_exr
 from microfacet.grid import DEFAULT_GRID, NDFGrid, rotate_z
 from microfacet.material import Material
 
@@ -447,10 +447,7 @@ class WardMaps:
              "brdf": "a_d/pi + ks exp(-tan^2(th_h)(cos^2 phi/au^2 + sin^2 phi/av^2)) / "
                      "(4 pi au av sqrt(cos_i cos_o)), phi from the tangent turned by angle"},
             indent=2) + "\n")
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
-        return folder
+        return replace_folder(tmp, folder)
 
     @classmethod
     def load(cls, folder) -> "WardMaps":

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -24,6 +25,20 @@ def atomic_path(path: Path):
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     return Path(tmp)
+
+
+def replace_folder(tmp: Path, folder: Path) -> Path:
+    """Swap a fully written folder ``tmp`` in for ``folder``: the old one is moved aside
+    first and removed only once the new one is in place, so a crash never leaves
+    ``folder`` half-written."""
+    tmp, folder = Path(tmp), Path(folder)
+    old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
+    if folder.exists():
+        os.replace(folder, old)
+    os.replace(tmp, folder)
+    if old.exists():
+        shutil.rmtree(old)
+    return folder
 
 
 def write_exr(path, channels: dict[str, np.ndarray], header: dict | None = None) -> None:

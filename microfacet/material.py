@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .exr import FormatError, read_channel, read_exr, write_exr
+from .exr import FormatError, read_channel, read_exr, replace_folder, write_exr
 from .grid import NDFGrid
 
 FORMAT_NAME = "tabulated-microfacet-material"
@@ -174,13 +174,7 @@ class Material:
             "provenance": self.provenance,
         }
         (tmp / "material.json").write_text(json.dumps(meta, indent=2) + "\n")
-        old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
-        if folder.exists():
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-        if old.exists():
-            shutil.rmtree(old)
-        return folder
+        return replace_folder(tmp, folder)
 
     @classmethod
     def load(cls, folder) -> "Material":
