@@ -89,7 +89,11 @@ def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
     reach ≥ 40 dB with the tabulated fit and it beats every baseline there; the report,
     its JSON and its pictures are written."""
     out = tmp_path / "rt"
-    res = CliRunner().invoke(cli, ["roundtrip", str(DEFAULT_GT), "-o", str(out), "--texels", "8", "8",
+    # The default satin in a warp/weft checker: every texel's NDF is one of two rotations.
+    recipe = dict(json.loads(DEFAULT_GT.read_text()), pattern="checker", squares=4)
+    gt = tmp_path / "satin_checker.json"
+    gt.write_text(json.dumps(recipe))
+    res = CliRunner().invoke(cli, ["roundtrip", str(gt), "-o", str(out), "--texels", "8", "8",
                                    "--geometry", "reference", "--capture", "closed-form",
                                    "--resolution", "32", "--spp", "4", "--quiet"], catch_exceptions=False)
     assert res.exit_code == 0, res.output
