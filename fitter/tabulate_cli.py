@@ -6,19 +6,7 @@ import click
 from microfacet.analytic import NDF_KINDS
 from microfacet.procedural import PATTERNS, tabulate_material
 
-
-def _rgb(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        parts = [float(v) for v in value.split(",")]
-    except ValueError:
-        raise click.BadParameter(f"expected a number or R,G,B, got {value!r}")
-    if len(parts) == 1:
-        parts *= 3
-    if len(parts) != 3:
-        raise click.BadParameter(f"expected a number or R,G,B, got {value!r}")
-    return tuple(parts)
+from .cli import rgb_option
 
 
 @click.command()
@@ -29,8 +17,8 @@ def _rgb(ctx, param, value):
 @click.option("--rotation", "rotation_deg", type=float, default=0.0, show_default=True,
               help="base rotation of the NDF about the normal, degrees")
 @click.option("--eta", type=click.FloatRange(min=1.0), default=1.5, show_default=True)
-@click.option("--ks", callback=_rgb, default="0.04", show_default=True, help="k_s, a number or R,G,B")
-@click.option("--albedo", callback=_rgb, default="0,0,0", show_default=True, help="R,G,B")
+@click.option("--ks", callback=rgb_option(0.0), default="0.04", show_default=True, help="k_s, a number or R,G,B")
+@click.option("--albedo", callback=rgb_option(0.0, 1.0), default="0,0,0", show_default=True, help="R,G,B")
 @click.option("--texels", type=(int, int), default=(1, 1), show_default=True, metavar="W H")
 @click.option("--pattern", type=click.Choice(PATTERNS), default="uniform", show_default=True,
               help="per-texel rotation field")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from fitter.cli import rgb_option
 from microfacet.exr import FormatError
 
 DEFAULT_GANTRY_URL = "sim://grbl"
@@ -75,18 +76,6 @@ def run(out, material, rig_path=None, port=DEFAULT_GANTRY_URL, led_port=DEFAULT_
     return manifest
 
 
-def _albedo(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        v = [float(x) for x in value.split(",")]
-    except ValueError:
-        raise click.BadParameter(f"expected a number or R,G,B, got {value!r}")
-    if len(v) not in (1, 3) or min(v) <= 0 or max(v) > 1:
-        raise click.BadParameter("expected one albedo or R,G,B in (0, 1]")
-    return v * 3 if len(v) == 1 else v
-
-
 @click.command()
 @click.argument("out", type=click.Path(file_okay=False))
 @click.option("--material", "-m", required=True, metavar="MAT_OR_SCENE",
@@ -101,7 +90,7 @@ def _albedo(ctx, param, value):
 @click.option("--camera", default="sim", show_default=True,
               help="'sim' (Mitsuba renders the emulated rig) or 'watch:FOLDER' (tethered camera)")
 @click.option("--resume", is_flag=True, help="continue an interrupted capture in OUT")
-@click.option("--reference", callback=_albedo, default=None, metavar="ALBEDO",
+@click.option("--reference", callback=rgb_option(0.0, 1.0, low_open=True), default=None, metavar="ALBEDO",
               help="OUT is a capture of a white diffuse reference of this albedo: calibrate "
                    "the LED intensities from it")
 @click.option("--calibration", type=click.Path(file_okay=False), default=None,
