@@ -263,6 +263,19 @@ class LineDevice:
         raise NotImplementedError
 
     def realtime(self, c: bytes) -> None:
+        """The real-time bytes both protocols share: ``?`` (status) and 0x18 (soft
+        reset), ignored while the device boots."""
+        if self.now() < self.boot_until:
+            return
+        if c == b"?":
+            self.emit(self.status_report())
+        elif c == b"\x18":
+            self.soft_reset()
+
+    def status_report(self) -> str:
+        raise NotImplementedError
+
+    def soft_reset(self) -> None:
         raise NotImplementedError
 
     def update(self) -> None:

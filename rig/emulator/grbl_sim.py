@@ -183,14 +183,6 @@ class GrblDevice(LineDevice):
             self.emit(UNLOCK_MSG)
 
     # -- real-time commands -------------------------------------------------------------------
-    def realtime(self, c: bytes) -> None:
-        if self.now() < self.boot_until:
-            return
-        if c == b"?":
-            self.emit(self.status_report())
-        elif c == b"\x18":
-            self.soft_reset()
-
     def status_report(self) -> str:
         self.update()
         p = self.mpos()

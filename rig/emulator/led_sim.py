@@ -64,18 +64,14 @@ class LedDevice(LineDevice):
         self.cancel_output_after(self.now())
         self._all_off()
 
-    def realtime(self, c: bytes) -> None:
-        if self.now() < self.boot_until:
-            return
-        if c == b"?":
-            self.emit(self.status_report())
-        elif c == b"\x18":
-            self.cancel_output_after(self.now())
-            self._rx.clear()
-            self._all_off()
-            self.busy_until = self.now()
-            self.emit("")
-            self.emit(BANNER)
+    def soft_reset(self) -> None:
+        """0x18: all LEDs off, input dropped, banner."""
+        self.cancel_output_after(self.now())
+        self._rx.clear()
+        self._all_off()
+        self.busy_until = self.now()
+        self.emit("")
+        self.emit(BANNER)
 
     def measured_current(self) -> float:
         lit = [(n, v) for n, v in enumerate(self.world.led_levels) if v > 0]
