@@ -43,6 +43,23 @@ def rgb_option(low: float | None = None, high: float | None = None, low_open: bo
     return parse
 
 
+def lobes_option(f):
+    """``--lobes auto|1..4``: lobes of the fitter's shape prior (fitter.partial)."""
+    def parse(ctx, param, value):
+        if value == "auto":
+            return value
+        try:
+            k = int(value)
+        except ValueError:
+            k = 0
+        if not 1 <= k <= 4:
+            raise click.BadParameter(f"expected 'auto' or an integer 1-4, got {value!r}")
+        return k
+    return click.option("--lobes", default="auto", show_default=True, callback=parse,
+                        help="GGX lobes of the shape prior and fallback: 1-4, or auto (1 or 2 "
+                             "per texel, whichever the data support)")(f)
+
+
 class LazyGroup(click.Group):
     def list_commands(self, ctx):
         return sorted(COMMANDS)

@@ -28,6 +28,7 @@ from microfacet.exr import atomic_path
 from microfacet.grid import NDFGrid
 from microfacet.material import Material
 
+from .cli import lobes_option
 from .partial import PartialNDFFit, refit
 from .samples import extract_samples, merge_exclusions, summarize_exclusions
 
@@ -113,8 +114,7 @@ def _load_synthesis():
               help="maximum σ/D fixed-point iterations (method.md §5.5)")
 @click.option("--tol", type=float, default=1e-4, show_default=True,
               help="stop when the mean relative change of the tables is below this")
-@click.option("--lobes", type=click.IntRange(1, 4), default=1, show_default=True,
-              help="GGX lobes of the shape prior / fallback")
+@lobes_option
 @click.option("--eta", type=click.FloatRange(min=1.0), default=None,
               help="fix η instead of fitting it")
 @click.option("--grid", "grid_shape", type=(int, int), default=(32, 96), show_default=True,

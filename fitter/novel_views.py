@@ -25,7 +25,16 @@ VIEWS = (("sphere", "envmap"), ("sphere", "point"), ("cloth", "envmap"), ("cloth
 #: One camera per shape, framing it whole.
 CAMERAS = {"sphere": dict(origin=(0.0, 1.3, 3.6), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov=36.0),
            "cloth": dict(origin=(0.0, 2.9, 4.2), target=(0.0, -0.05, 0.0), up=(0.0, 1.0, 0.0), fov=40.0)}
+#: The point light alone, no ambient term: with emitter sampling its images are then exact
+#: up to the pixel filter, so the point-light views compare BSDFs without Monte Carlo noise.
 POINT_LIGHT = dict(position=(2.2, 3.0, 2.6), intensity=14.0)
+#: Direct illumination by emitter sampling only. Every BSDF is then evaluated at the same
+#: light directions (same seed, same sample stream), so an error image shows how the
+#: BSDFs differ, not how their sampling routines differ: with path tracing and MIS the
+#: same-seed noise of two BSDFs is correlated in a way that favours a BSDF whose sampling
+#: resembles the reference's (at 64 spp the seed-to-seed PSNR is 22-25 dB, below the
+#: differences being measured). Sampling is verified by the chi-square tests instead.
+INTEGRATOR = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0}
 
 
 # -- procedural geometry -----------------------------------------------------------------
@@ -162,7 +171,7 @@ def scene_dict(shape_file, lighting: str, bsdf: dict, envmap_file=None, resoluti
     c = _camera(shape_file)
     scene = {
         "type": "scene",
-        "integrator": {"type": "path", "max_depth": 2},
+        "integrator": dict(INTEGRATOR),
         "sensor": {"type": "perspective", "fov": c["fov"],
                    "to_world": mi.ScalarTransform4f().look_at(origin=c["origin"], target=c["target"],
                                                               up=c["up"]),
@@ -176,7 +185,6 @@ def scene_dict(shape_file, lighting: str, bsdf: dict, envmap_file=None, resoluti
     elif lighting == "point":
         scene["light"] = {"type": "point", "position": list(POINT_LIGHT["position"]),
                           "intensity": {"type": "rgb", "value": POINT_LIGHT["intensity"]}}
-        scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": 0.02}}
     else:
         raise ValueError(f"unknown lighting {lighting!r}")
     return scene
@@ -204,11 +212,11 @@ def scene_xml(path, shape_file, lighting: str, bsdf: dict, envmap_file=None,
     light = (f'  <emitter type="envmap">\n    <string name="filename" value="{rel(envmap_file)}"/>\n  </emitter>\n'
              if lighting == "envmap" else
              f'  <emitter type="point">\n    <point name="position" value="{", ".join(map(str, POINT_LIGHT["position"]))}"/>\n'
-             f'    <rgb name="intensity" value="{POINT_LIGHT["intensity"]}"/>\n  </emitter>\n'
-             '  <emitter type="constant">\n    <rgb name="radiance" value="0.02"/>\n  </emitter>\n')
+             f'    <rgb name="intensity" value="{POINT_LIGHT["intensity"]}"/>\n  </emitter>\n')
     text = (
         '<scene version="3.0.0">\n'
-        '  <integrator type="path">\n    <integer name="max_depth" value="2"/>\n  </integrator>\n'
+        '  <integrator type="direct">\n    <integer name="emitter_samples" value="1"/>\n'
+        '    <integer name="bsdf_samples" value="0"/>\n  </integrator>\n'
         '  <sensor type="perspective">\n'
         f'    <float name="fov" value="{c["fov"]}"/>\n'
         '    <transform name="to_world">\n'

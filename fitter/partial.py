@@ -68,10 +68,28 @@ SIGNAL_FLOOR = 1e-3
 #: part of the lobe, where the signal is, determine its shape, and the dim tail (where
 #: an error in a_d shows) follow from it.
 LOBE_WEIGHT_POWER = 1.0
-#: Widest lobe of the prior (GGX α): wider ones are not supported by a partial patch.
+#: Widest lobe of the prior (GGX α) when it is a single lobe. Broad lobes are common in
+#: measured materials (paper, matte cloth: α ≈ 0.6-0.7); a cap below the true width makes
+#: the η search absorb the misfit (η pinned at its floor, a false grazing rise).
+ALPHA_MAX_SINGLE = 1.0
+#: Widest lobe of a mixture: with two lobes a broad one trades off against the other lobe
+#: and the diffuse term, so each is held narrower.
 ALPHA_MAX = 0.5
+#: ``n_lobes="auto"``: a texel gets the two-lobe prior only where it has less than this
+#: fraction of the single lobe's misfit.
+LOBE_GAIN = 0.5
+#: The lobe of no texel (used for the second lobe of a single-lobe texel).
+NO_LOBE = np.array([1e6, 0.0, 0.0, 1e6, 1e6, 0.0])
 #: η held during the first ``eta_warmup`` passes (a common dielectric).
 ETA_START = 1.5
+#: η search: the largest η whose misfit exceeds the smallest by at most this fraction
+#: of the smallest's excess over the noise floor (:func:`conservative_eta`). With one
+#: view, η is identified only through the prior's shape (module docstring), so where
+#: the prior does not fit exactly the misfit is flat over a wide range of η; the largest
+#: such η is the weakest grazing rise the data allow. A false rise grows without bound
+#: towards grazing angles (F̂ → 1 / F(1; η)), a missing one is bounded. Where the prior
+#: fits (a microfacet material), the minimum is sharp and this is the best-fitting η.
+ETA_TOLERANCE = 0.1
 
 
 # -- geometry ------------------------------------------------------------------------------
@@ -131,6 +149,8 @@ class LobeFit:
 
     beta: np.ndarray        # (N, K, 6)
     residual: np.ndarray    # (N,) weighted relative misfit at the samples
+    counts: np.ndarray | None = None   # (N,) lobes in use per texel (n_lobes="auto")
+    pair: np.ndarray | None = None     # (N, 2, 6) the two-lobe fit, to warm-start the next one
 
     def evaluate(self, feats, cos4):
         """E at per-texel directions: features (..., N, 6), cos⁴θ (..., N) → (..., N)."""
@@ -201,6 +221,19 @@ def lobe_misfit(e, e_fit, weight):
     return np.sum(w * r * r, 0) / np.maximum(np.sum(w, 0), 1e-300)
 
 
+def noise_misfit(e, e_fit, weight):
+    """The part of :func:`lobe_misfit` that sample noise explains, per texel: half the
+    weighted mean square difference of the relative residuals of consecutive samples.
+    Consecutive samples are neighbouring LEDs of one gantry step, close in h, so a smooth
+    misfit of the prior cancels in their difference and noise does not."""
+    pos = e > 0
+    emax = np.max(np.where(pos, e, 0.0), axis=0, keepdims=True)
+    w = np.where(pos, weight * (np.maximum(e, 0) / np.maximum(emax, 1e-300)) ** LOBE_WEIGHT_POWER, 0.0)
+    r = np.where(pos, e_fit / np.where(pos, e, 1.0) - 1.0, 0.0)
+    wp = np.sqrt(w[1:] * w[:-1])
+    return 0.5 * np.sum(wp * (r[1:] - r[:-1]) ** 2, 0) / np.maximum(np.sum(wp, 0), 1e-300)
+
+
 def _local_weight(e, feats_q, weight, radius):
     """``weight`` times a Gaussian window (in slope space) around each texel's brightest
     sample of ``e``: it isolates one lobe for the initial fit."""
@@ -221,7 +254,7 @@ def fit_lobes(e, weight, feats_t, feats_q, cos4, n_lobes: int = 1, sweeps: int =
         return LobeFit(beta[:, None], None).evaluate(feats_q, cos4)
 
     if n_lobes == 1:
-        beta = fit_lobe(e, weight, feats_t, cos4)
+        beta = fit_lobe(e, weight, feats_t, cos4, alpha_max=ALPHA_MAX_SINGLE)
         return LobeFit(beta[:, None], lobe_misfit(e, one(beta), weight))
     betas, parts = [], []
     if init is not None:
@@ -240,6 +273,40 @@ def fit_lobes(e, weight, feats_t, feats_q, cos4, n_lobes: int = 1, sweeps: int =
             betas[k] = fit_lobe(shares[k], weight, feats_t, cos4)
             parts[k] = one(betas[k])
     return LobeFit(np.stack(betas, 1), lobe_misfit(e, sum(parts), weight))
+
+
+def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int = 6,
+                   init=None) -> LobeFit:
+    """One or two lobes per texel. With ``counts`` None both priors are fitted and a
+    texel gets two where their misfit is below LOBE_GAIN × the single lobe's (a second
+    lobe always fits a little better; it must earn its parameters). With ``counts`` (N,)
+    given, each texel's prior is refitted with that many lobes. ``init`` (N, 2, 6)
+    warm-starts the two-lobe fits. Single-lobe texels carry NO_LOBE as their second."""
+    n = e.shape[1]
+    two_init = init
+
+    def part(sel, k):
+        sub = fit_lobes(e[:, sel], weight[:, sel], feats_t[sel], feats_q[:, sel], cos4[:, sel], k,
+                        sweeps=sweeps, init=None if two_init is None or k == 1 else two_init[sel])
+        return sub.beta, sub.residual
+
+    if counts is None:
+        b1, r1 = part(slice(None), 1)
+        b2, r2 = part(slice(None), 2)
+        two = r2 < LOBE_GAIN * r1
+        pair = b2
+    else:
+        two = counts == 2
+        b1, r1 = np.zeros((n, 1, 6)), np.zeros(n)
+        b2, r2 = np.zeros((n, 2, 6)), np.zeros(n)
+        if np.any(~two):
+            b1[~two], r1[~two] = part(~two, 1)
+        if np.any(two):
+            b2[two], r2[two] = part(two, 2)
+        pair = None
+    beta = np.where(two[:, None, None], b2,
+                    np.concatenate([b1, np.broadcast_to(NO_LOBE, (n, 1, 6))], 1))
+    return LobeFit(beta, np.where(two, r2, r1), counts=np.where(two, 2, 1), pair=pair)
 
 
 # -- push-pull (Gortler et al. 1996), periodic in φ ----------------------------------------
@@ -326,6 +393,35 @@ def masked_quantile(a, mask, q):
 
 
 # -- the fit ----------------------------------------------------------------------------
+def conservative_eta(t, res, tol: float, floor=0.0, refine: bool = True) -> np.ndarray:
+    """Per texel, the largest t (rows ascending, (K, N)) up to which the misfit ``res``
+    (K, N) stays within ``tol`` × (its smallest − ``floor``) of its smallest, going up
+    from the minimum. ``floor`` (N,) is the part of the misfit that noise explains: under
+    noise the tolerance shrinks to the best fit, so noise does not move η. With
+    ``refine``: the crossing of the tolerance level between that row and the next, by
+    linear interpolation; with no tolerance left, a parabola through the minimum."""
+    cols = np.arange(t.shape[1])
+    rows = np.arange(len(t))[:, None]
+    kmin = np.argmin(res, 0)
+    best = res[kmin, cols]
+    level = best + tol * np.maximum(best - floor, 0.0)
+    above = (res > level) & (rows > kmin)
+    k = np.where(above.any(0), np.argmax(above, 0), len(t)) - 1
+    if not refine:
+        return t[k, cols]
+    dt = t[1] - t[0]
+    kp = np.clip(kmin, 1, len(t) - 2)
+    r0, r1, r2 = (res[kp + d, cols] for d in (-1, 0, 1))
+    denom = r0 - 2 * r1 + r2
+    frac = np.where(denom > 0, 0.5 * (r0 - r2) / np.where(denom > 0, denom, 1.0), 0.0)
+    at_min = t[kp, cols] + np.clip(frac, -1.0, 1.0) * dt
+    kn = np.minimum(k + 1, len(t) - 1)
+    rk, rn = res[k, cols], res[kn, cols]
+    cross = np.where(rn > rk, np.clip((level - rk) / np.where(rn > rk, rn - rk, 1.0), 0.0, 1.0), 0.0)
+    beyond = t[k, cols] + np.where(kn > k, cross, 0.0) * dt
+    return np.where(level > best, beyond, at_min)
+
+
 def eta_candidates(n: int = 16) -> np.ndarray:
     """η values of the grid search: log-spaced in η − 1 over [ETA_FIT_MIN − 1, ETA_MAX − 1]."""
     return 1.0 + np.geomspace(ETA_FIT_MIN - 1.0, ETA_MAX - 1.0, n)
@@ -346,6 +442,7 @@ class _Chunk:
     sigma: SigmaLookup
     region: np.ndarray      # (N, size) bool
     sampled: np.ndarray     # (N, size) bool
+    counts: np.ndarray | None = None   # (N,) lobes per texel, once chosen (n_lobes="auto")
 
 
 class PartialNDFFit:
@@ -358,16 +455,21 @@ class PartialNDFFit:
     ``init`` the starting guess for σ: None (σ = 1 on the first pass, method.md §5.4) or
     tables (nt, nphi) / (N, nt, nphi) from which σ is computed; ``eta`` fixes η instead of
     fitting it; ``n_lobes`` lobes in the shape prior (1 for single-lobe materials, 2 for
-    satin-like ones), ``sweeps``/``warm_sweeps`` their EM rounds (cold / warm-started);
+    satin-like ones, or "auto": 1 or 2 per texel, chosen by misfit at the end of round 0
+    and then held), ``sweeps``/``warm_sweeps`` their EM rounds (cold / warm-started);
     ``eta_rounds`` η searches, each followed by the fixed-point iteration at that η;
+    ``eta_tolerance`` the misfit tolerance of the η choice (ETA_TOLERANCE; 0 = best fit);
     ``diffuse``: "prior" (a_d from the prior's residual, method.md §5.2 made exact) or
     "percentile" (the paper's low percentile only; biased high by the lobe's tails);
-    ``dim_fraction`` of the samples used for a_d; ``min_samples`` per texel.
+    ``dim_fraction`` of the samples used for a_d; ``diffuse_start`` "ggx" or
+    "percentile", the first a_d of single-lobe texels (:meth:`_initial_diffuse`; with
+    "auto" lobes, set when the count is chosen); ``min_samples`` per texel.
 
     Attributes after :meth:`fit`: ``tables_`` (N, nt, nphi) normalised D, with the
     fallback lobe in unobserved bins; ``observed_`` (N, nt, nphi) bool; ``sampled_``
     bins that hold samples; ``ks_`` (N, 3); ``eta_`` (N,); ``albedo_`` (N, 3);
-    ``lobe_`` (N, 6) fallback lobe coefficients (of k_s D); ``ok_`` (N,) texels with
+    ``lobe_`` (N, K, 6) fallback lobe coefficients (of k_s D; K = 2 for "auto"),
+    ``lobe_count_`` (N,) lobes each texel uses; ``ok_`` (N,) texels with
     enough samples; ``history_`` mean relative change of the tables per iteration
     (all rounds in sequence); ``phase_histories_`` the same per chunk and per round
     (round 0 at η = ETA_START, then after each η search); ``n_iter_`` iterations run
@@ -377,8 +479,9 @@ class PartialNDFFit:
     def __init__(self, grid: NDFGrid = DEFAULT_GRID, n_iter: int = 30, tol: float = 1e-4,
                  diffuse_percentile: float = 5.0, n_eta: int = 16, chunk: int = 2048,
                  raster: int = 32, close: int = 1, init=None, eta=None, min_samples: int = 16,
-                 n_lobes: int = 1, sweeps: int = 10, warm_sweeps: int = 6,
+                 n_lobes: int | str = 1, sweeps: int = 10, warm_sweeps: int = 6,
                  dim_fraction: float = 0.25, eta_rounds: int = 2, diffuse: str = "prior",
+                 eta_tolerance: float = ETA_TOLERANCE, diffuse_start: str = "ggx",
                  progress: bool = False):
         self.grid, self.n_iter, self.tol = grid, n_iter, tol
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
@@ -386,9 +489,15 @@ class PartialNDFFit:
         self.min_samples, self.progress, self.n_lobes = min_samples, progress, n_lobes
         self.sweeps, self.warm_sweeps = sweeps, warm_sweeps
         self.dim_fraction, self.eta_rounds = dim_fraction, eta_rounds
+        self.eta_tolerance = eta_tolerance
         if diffuse not in ("prior", "percentile"):
             raise ValueError(f"diffuse must be 'prior' or 'percentile', got {diffuse!r}")
         self.diffuse = diffuse
+        if diffuse_start not in ("ggx", "percentile"):
+            raise ValueError(f"diffuse_start must be 'ggx' or 'percentile', got {diffuse_start!r}")
+        self.diffuse_start = diffuse_start
+        if n_lobes != "auto" and not (isinstance(n_lobes, (int, np.integer)) and n_lobes >= 1):
+            raise ValueError(f"n_lobes must be a positive integer or 'auto', got {n_lobes!r}")
 
     # -- public -------------------------------------------------------------------------
     def fit(self, samples: TexelSamples, base_tables=None) -> "PartialNDFFit":
@@ -402,7 +511,8 @@ class PartialNDFFit:
         self.sampled_ = np.zeros((n, *g.shape), bool)
         self.ks_, self.albedo_ = np.zeros((n, 3)), np.zeros((n, 3))
         self.eta_, self.ok_ = np.zeros(n), np.zeros(n, bool)
-        self.lobe_ = np.zeros((n, self.n_lobes, 6))
+        self.lobe_ = np.zeros((n, 2 if self.n_lobes == "auto" else self.n_lobes, 6))
+        self.lobe_count_ = np.zeros(n, np.int64)
         histories, self.phase_histories_ = [], []
         starts = range(0, n, self.chunk)
         if self.progress:
@@ -456,9 +566,7 @@ class PartialNDFFit:
         c = self._prepare(s)
         q, n = c.valid.shape
         ok = c.valid.sum(0) >= self.min_samples
-        diffuse = np.stack([masked_quantile(c.rho[..., k], c.valid, self.diffuse_percentile / 100)
-                            for k in range(3)], -1)
-        diffuse = np.maximum(np.nan_to_num(diffuse), 0.0)
+        diffuse = self._initial_diffuse(s, c, np.full(n, self.n_lobes == 1))
         base = None if base_tables is None else self._normalised(base_tables, n)
         tables = self._initial_tables(n)
         if tables is None and base is not None:
@@ -468,7 +576,14 @@ class PartialNDFFit:
         rounds = 1 if self.eta is not None else 1 + self.eta_rounds
         for rnd in range(rounds):
             if rnd > 0:
-                eta = self._search_eta(c, p, base, lobe, eta, coarse=(rnd == 1))
+                if lobe.counts is not None and c.counts is None:
+                    c.counts = lobe.counts      # the lobe count is chosen once, at η = ETA_START
+                    if self.diffuse == "prior":
+                        diffuse = self._initial_diffuse(s, c, c.counts == 1, diffuse)
+                        p = 4.0 * (np.where(c.valid[..., None], c.rho - diffuse[None], 0.0)
+                                   @ LUMINANCE) * sig_i * sig_o[None]
+                floor = noise_misfit(e, prior_s, self._signal_weight(c, e))
+                eta = self._search_eta(c, p, base, lobe, eta, floor, coarse=(rnd == 1))
             phase = []
             for it in range(self.n_iter):
                 sig_i, sig_o = (np.ones((q, n)), np.ones(n)) if tables is None else c.sigma(tables)
@@ -501,8 +616,31 @@ class PartialNDFFit:
         self.ok_[sel] = ok
         if lobe is not None:
             self.lobe_[sel] = lobe.beta
+            self.lobe_count_[sel] = (lobe.counts if lobe.counts is not None
+                                     else np.full(n, lobe.beta.shape[1]))
         self.phase_histories_.append(phases)
         return np.array(history)
+
+    def _initial_diffuse(self, s: TexelSamples, c: _Chunk, single, current=None):
+        """a_d/π to start from (N, 3). For texels whose prior is a ``single`` lobe, with
+        ``diffuse_start`` "ggx": the albedo of a per-texel anisotropic GGX fit
+        (fitter.baselines), whose rigid lobe separates a broad lobe from the diffuse part
+        where the fixed point of :meth:`_diffuse` moves a_d only slowly (α ≳ 0.5: from a
+        percentile start, k_s of an α = 0.7 GGX was 27 % off after the iterations). For
+        the others (GGX cannot fit a satin's two lobes): ``current``, or a low
+        percentile of ρ (method.md §5.2). With "auto" lobes the single-lobe texels
+        restart from the GGX albedo once their count is chosen (end of round 0); a GGX
+        start before the choice misleads it on satin texels."""
+        if current is None:
+            current = np.stack([masked_quantile(c.rho[..., k], c.valid, self.diffuse_percentile / 100)
+                                for k in range(3)], -1)
+        d = np.maximum(np.nan_to_num(current), 0.0)
+        if self.diffuse_start == "ggx" and np.any(single):
+            from .baselines import AnisotropicGGX
+
+            ggx = AnisotropicGGX().fit(s.subset(np.flatnonzero(single)))
+            d[single] = np.maximum(np.nan_to_num(ggx.params_["albedo"] / np.pi), 0.0)
+        return d
 
     def _normalised(self, tables, n):
         """Tables (n, size) normalised; all-zero or non-finite ones (e.g. a texel that
@@ -527,28 +665,26 @@ class PartialNDFFit:
         r = e / np.maximum(emax, 1e-300)
         return np.where(c.valid & (r > SIGNAL_FLOOR), np.clip(r / 0.01, 0.0, 1.0), 0.0)
 
-    def _search_eta(self, c, p, base, lobe, eta, coarse: bool):
-        """η per texel (method.md §5.7, with the prior of the module docstring): the η for
-        which E = P / F̂(η) is best explained by the prior. With ``coarse``: a log-spaced
-        grid over [ETA_FIT_MIN, ETA_MAX], then 9 values spanning the best one's neighbours;
-        otherwise 9 values around the current η. A parabola through the best triple
-        gives the final value. Every candidate's lobes start from the converged ones."""
+    def _search_eta(self, c, p, base, lobe, eta, floor, coarse: bool):
+        """η per texel (method.md §5.7, with the prior of the module docstring): the
+        largest η for which E = P / F̂(η) is explained by the prior to within
+        ETA_TOLERANCE of the best misfit above the noise ``floor`` (the misfit of the
+        data-interpolating table; :func:`conservative_eta`). With ``coarse``: a
+        log-spaced grid over [ETA_FIT_MIN, ETA_MAX], then 9 values spanning the chosen
+        one's neighbours; otherwise 9 values around the current η. Every candidate's
+        lobes start from the converged ones."""
         n = p.shape[1]
-        cols = np.arange(n)
         t_coarse = np.log(eta_candidates(self.n_eta) - 1.0)
         step = t_coarse[1] - t_coarse[0]
         centre = np.log(eta - 1.0)
         if coarse:
-            res, _ = self._eta_residuals(c, p, base, np.repeat(t_coarse[:, None], n, 1), lobe)
-            centre = t_coarse[np.argmin(res, 0)]
+            t = np.repeat(t_coarse[:, None], n, 1)
+            res, _ = self._eta_residuals(c, p, base, t, lobe)
+            centre = conservative_eta(t, res, self.eta_tolerance, floor, refine=False)
         t = centre[None] + np.linspace(-step, step, 9)[:, None]
         res, _ = self._eta_residuals(c, p, base, t, lobe)
-        k = np.clip(np.argmin(res, 0), 1, len(t) - 2)
-        r0, r1, r2 = (res[k + d, cols] for d in (-1, 0, 1))
-        denom = r0 - 2 * r1 + r2
-        frac = np.where(denom > 0, 0.5 * (r0 - r2) / np.where(denom > 0, denom, 1.0), 0.0)
-        tb = t[k, cols] + np.clip(frac, -1.0, 1.0) * (t[1] - t[0])
-        return np.clip(1.0 + np.exp(tb), ETA_FIT_MIN, ETA_MAX)
+        return np.clip(1.0 + np.exp(conservative_eta(t, res, self.eta_tolerance, floor)),
+                       ETA_FIT_MIN, ETA_MAX)
 
     def _eta_residuals(self, c, p, base, t, warm):
         """Misfit of the prior for η = 1 + exp(t), t (K, N) per texel: (K, N), and the
@@ -566,9 +702,13 @@ class PartialNDFFit:
         prior serves in :func:`refit`; the completed tables there only supply σ and the
         unobserved bins (see :meth:`_tabulate`)."""
         w = self._signal_weight(c, e)
-        lobe = fit_lobes(e, w, c.feats_t, c.feats_q, c.cos4, self.n_lobes,
-                         sweeps=self.sweeps if warm is None or search else self.warm_sweeps,
-                         init=None if warm is None else warm.beta)
+        sweeps = self.sweeps if warm is None or search else self.warm_sweeps
+        if self.n_lobes == "auto":
+            init = None if warm is None else (warm.pair if warm.pair is not None else warm.beta)
+            lobe = fit_lobes_auto(e, w, c.feats_t, c.feats_q, c.cos4, c.counts, sweeps, init)
+        else:
+            lobe = fit_lobes(e, w, c.feats_t, c.feats_q, c.cos4, self.n_lobes, sweeps=sweeps,
+                             init=None if warm is None else warm.beta)
         return lobe, None, lobe.residual
 
     def _tabulate(self, c, e, lobe, base):

@@ -59,7 +59,7 @@ class RoundTripConfig:
     heldout_every: int = 5                 # every k-th image is held out
     capture: str = "mitsuba"               # the rig's simulated camera, or "closed-form" (numpy)
     noise: float = 0.0                     # relative sensor noise of the capture
-    lobes: int = 2                         # GGX lobes of the fitter's shape prior (fit --lobes)
+    lobes: int | str = "auto"              # GGX lobes of the fitter's shape prior (fit --lobes)
     baselines: tuple[str, ...] = tuple(BASELINES)
     views: tuple = None                    # default: novel_views.VIEWS
     resolution: int = 128
@@ -315,7 +315,7 @@ def _prepare_capture_folder(folder: Path, key: str) -> bool:
 
 
 # -- the fit ----------------------------------------------------------------------------------------
-def fit_capture(capture, out, progress: bool = True, lobes: int = 2) -> tuple[Material, Material | None, dict]:
+def fit_capture(capture, out, progress: bool = True, lobes: int | str = "auto") -> tuple[Material, Material | None, dict]:
     """Fit the capture with the project's fitter (method.md §5-6): the completed
     material (saved to ``out``), the partial one if the fitter reports it, and stats."""
     import inspect
@@ -335,7 +335,7 @@ def fit_capture(capture, out, progress: bool = True, lobes: int = 2) -> tuple[Ma
     return material, partial, stats
 
 
-def _compose_fit(capture, out, progress: bool = True, lobes: int = 2, chunk: int = 4096):
+def _compose_fit(capture, out, progress: bool = True, lobes: int | str = "auto", chunk: int = 4096):
     """The stages of ``fit-material fit`` in its order (fitter/fit_cli.py), keeping the
     partial result for the report: per chunk of texels the partial fit (method.md §5),
     synthesis over all texels (§6), per chunk the refit with the completed tables

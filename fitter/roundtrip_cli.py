@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from .cli import lobes_option
 from .roundtrip import DEFAULT_GT, RoundTripConfig, format_table, run_roundtrip
 
 #: The demo's rig: the default rig with a coarser gantry step and a smaller camera, and
@@ -33,8 +34,7 @@ def _common(f):
                                              "or in closed form (exact, numpy)"),
         click.option("--noise", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
                      help="relative sensor noise of the simulated capture"),
-        click.option("--lobes", type=click.IntRange(1, 4), default=2, show_default=True,
-                     help="GGX lobes of the fitter's shape prior (as fit --lobes)"),
+        lobes_option,
         click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
                      help="hold out every k-th light from the fit"),
         click.option("--resolution", type=click.IntRange(min=8), default=128, show_default=True,

@@ -7,7 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from fitter.partial import PartialNDFFit, masked_quantile, push_pull, refit
+from fitter.partial import (PartialNDFFit, conservative_eta, masked_quantile, noise_misfit, push_pull,
+                            refit)
 from fitter.samples import extract_samples, reference_samples
 from microfacet.analytic import make_ndf
 from microfacet.capture import Manifest
@@ -97,6 +98,68 @@ def test_unobserved_bins_hold_the_documented_fallback(ggx_fit):
     un = ~fit.observed_.reshape(s.n_texels, -1)
     err = np.sqrt(((t - gt) ** 2 * un).sum(1) / ((gt ** 2) * un).sum(1))
     assert err.max() < 0.1
+
+
+def test_broad_lobe_keeps_its_eta(tmp_path):
+    """A broad GGX lobe (α = 0.7, like measured paper): the single-lobe prior may be as
+    wide as the data, so η is recovered rather than pushed to its floor (with the prior
+    capped at α = 0.5, η sat at 1.2 and the misfit was 10× larger)."""
+    mat = _material("ggx", 0.7, 0.7, (3, 3), rotation=0.0)
+    s = extract_samples(_capture(tmp_path / "broad", mat, (3, 3)))
+    fit = PartialNDFFit(n_lobes="auto").fit(s)
+    e = _errors(fit, s, mat)
+    print(f"\nbroad GGX: η {fit.eta_.round(3)}, D err max {e['ndf'].max():.4f}, k_s {e['ks'].max():.4f}")
+    assert np.all(fit.lobe_count_ == 1)
+    assert e["eta"].max() < 0.1
+    # a_d and a broad lobe trade off, and the fixed point moves a_d slowly: k_s is the
+    # weakest number here (2 % from the GGX start with --lobes 1, 9 % with auto)
+    assert e["ndf"].max() < 0.05 and e["ks"].max() < 0.12 and e["albedo"].max() < 0.05
+
+
+def test_auto_lobes_choose_what_the_data_support(tmp_path):
+    """``n_lobes="auto"``: one lobe for a GGX texel, two for a satin texel whose two
+    thread lobes both lie in the observed patch, and the same fit as the fixed choice."""
+    ggx = _material("ggx", 0.1, 0.25, (2, 2), rotation=30.0)
+    satin = _material("satin2", 0.15, 0.3, (2, 2), rotation=30.0)
+    for mat, want in ((ggx, 1), (satin, 2)):
+        s = extract_samples(_capture(tmp_path / f"c{want}", mat, (2, 2)))
+        auto = PartialNDFFit(n_lobes="auto").fit(s)
+        fixed = PartialNDFFit(n_lobes=want).fit(s)
+        assert np.all(auto.lobe_count_ == want)
+        # the same fit, reached on a different path (round 0 fits both priors)
+        assert np.abs(auto.eta_ - fixed.eta_).max() < 0.02
+        d = np.linalg.norm(auto.tables_ - fixed.tables_, axis=(1, 2)) / np.linalg.norm(fixed.tables_, axis=(1, 2))
+        assert d.max() < 0.02
+    with pytest.raises(ValueError, match="n_lobes"):
+        PartialNDFFit(n_lobes="two")
+
+
+def test_conservative_eta_rule():
+    """The largest η within the tolerance of the best misfit, measured above the noise
+    floor; with no tolerance, the parabola through the minimum."""
+    t = np.linspace(-1.0, 1.0, 21)[:, None].repeat(3, 1)
+    res = np.stack([0.01 + 0.05 * np.abs(t[:, 0] - 0.2),             # a sharp minimum at 0.2
+                    0.01 + 0.001 * np.abs(t[:, 1]),                  # flat: all within 10 %
+                    0.01 + 0.05 * np.abs(t[:, 2] - 0.2)], 1)
+    best = conservative_eta(t, res, 0.0)
+    np.testing.assert_allclose(best, [0.2, 0.0, 0.2], atol=1e-9)
+    tol = conservative_eta(t, res, 0.1, floor=np.array([0.0, 0.0, 0.01]))
+    assert abs(tol[0] - 0.22) < 1e-9                         # where the misfit reaches 0.011
+    assert tol[1] == 1.0                                     # the whole range fits
+    assert abs(tol[2] - 0.2) < 1e-9                          # all of the misfit is noise
+
+
+def test_noise_misfit_measures_sample_noise():
+    """Half the mean square difference of consecutive relative residuals: σ² for
+    independent relative noise σ, whatever the smooth misfit of the prior."""
+    rng = np.random.default_rng(3)
+    q = np.linspace(0, 1, 4000)[:, None]
+    e_fit = np.exp(-((q - 0.5) ** 2) / 0.1) * np.ones((1, 2))
+    smooth = 1.0 + 0.2 * np.sin(6 * q)                                  # prior misfit
+    e = e_fit * smooth * (1.0 + np.array([0.0, 0.05]) * rng.standard_normal((4000, 2)))
+    nu = noise_misfit(e, e_fit, np.ones_like(e))
+    assert nu[0] < 1e-5
+    assert abs(nu[1] / 0.05 ** 2 - 1) < 0.15
 
 
 # -- 2. convergence and independence of the starting guess ----------------------------------
