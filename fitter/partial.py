@@ -4,7 +4,8 @@
 texels (matrix products and ``bincount`` scatters, no Python loop per texel):
 
 1. BRDF samples ρ_q come from :mod:`fitter.samples`.
-2. Diffuse: a_d/π = a low percentile of ρ_q per channel on the first pass; afterwards
+2. Diffuse: a_d/π = a low percentile of ρ_q per channel on the first pass (for
+   single-lobe texels the albedo of an anisotropic GGX fit, see _initial_diffuse); afterwards
    the median of ρ_q − (predicted specular), which is unbiased under symmetric noise and
    exact without noise (GGX-like lobes have long tails, so min_q ρ_q is biased high).
 3. Specular: ρ_s = ρ − a_d/π, reduced to luminance Y (Rec. 709 weights) for the NDF;
@@ -23,8 +24,9 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
    :mod:`microfacet.tables`, looked up bilinearly, exactly as :class:`microfacet.brdf.BRDF`
    renders), re-estimate, until the table changes by less than ``tol``.
 6. k_s = ∫ P(h) (h·n) dω over the completed table; D = P / k_s.
-7. η: a grid search over η ∈ ops.ETA_FIT_RANGE = [1.2, 20] (log-spaced in η − 1), refined
-   by a parabola.
+7. η: a grid search over η ∈ ops.ETA_FIT_RANGE = [1.2, 20] (log-spaced in η − 1) for
+   the largest η within ETA_TOLERANCE of the best misfit above the noise floor
+   (:func:`conservative_eta`, :func:`noise_misfit`).
 
 Identifiability of η and the fallback (method.md §5 says nothing here): with one fixed
 view, each half vector is seen with exactly one light, so cos θ_d = o·h is a function of
