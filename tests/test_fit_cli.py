@@ -111,3 +111,12 @@ def test_excluded_images_are_reported(capture, tmp_path, capsys):
     code, _, err = _run(["fit", str(folder), "-o", str(tmp_path / "m"), "--strict",
                          "--no-synthesis"], capsys)
     assert code == 2 and "strict" in err
+
+
+@pytest.mark.parametrize("value", ["x", "0", "5"])
+def test_lobes_option_rejects_what_it_cannot_fit(tmp_path, value, capsys):
+    """--lobes takes auto or 1-4; anything else is a usage error (exit status 2)."""
+    with pytest.raises(SystemExit) as e:
+        main(["fit", str(tmp_path), "-o", str(tmp_path / "m"), "--lobes", value])
+    assert e.value.code == 2
+    assert "expected 'auto' or an integer 1-4" in capsys.readouterr().err
