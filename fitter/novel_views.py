@@ -190,6 +190,12 @@ def scene_dict(shape_file, lighting: str, bsdf: dict, envmap_file=None, resoluti
     return scene
 
 
+def _xml_integrator() -> str:
+    """INTEGRATOR (integer properties only) as scene XML."""
+    props = "".join(f'    <integer name="{k}" value="{v}"/>\n' for k, v in INTEGRATOR.items() if k != "type")
+    return f'  <integrator type="{INTEGRATOR["type"]}">\n{props}  </integrator>\n'
+
+
 def _xml_bsdf(bsdf: dict, indent: str) -> str:
     props = "".join(f'{indent}  <string name="{k}" value="{v}"/>\n' for k, v in bsdf.items() if k != "type")
     return f'{indent}<bsdf type="{bsdf["type"]}">\n{props}{indent}</bsdf>\n'
@@ -215,8 +221,7 @@ def scene_xml(path, shape_file, lighting: str, bsdf: dict, envmap_file=None,
              f'    <rgb name="intensity" value="{POINT_LIGHT["intensity"]}"/>\n  </emitter>\n')
     text = (
         '<scene version="3.0.0">\n'
-        '  <integrator type="direct">\n    <integer name="emitter_samples" value="1"/>\n'
-        '    <integer name="bsdf_samples" value="0"/>\n  </integrator>\n'
+        + _xml_integrator() +
         '  <sensor type="perspective">\n'
         f'    <float name="fov" value="{c["fov"]}"/>\n'
         '    <transform name="to_world">\n'

@@ -214,12 +214,18 @@ def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
     return _positive_lobe(beta, np.where(np.isfinite(y_min), y_min, 1e6), alpha_max)
 
 
-def lobe_misfit(e, e_fit, weight):
-    """Σ W (Ê/E − 1)² / Σ W with W = weight (E/E_max)^LOBE_WEIGHT_POWER over E > 0."""
+def _relative_residuals(e, e_fit, weight):
+    """W = weight (E/E_max)^LOBE_WEIGHT_POWER and r = Ê/E − 1 over E > 0 (0 elsewhere)."""
     pos = e > 0
     emax = np.max(np.where(pos, e, 0.0), axis=0, keepdims=True)
     w = np.where(pos, weight * (np.maximum(e, 0) / np.maximum(emax, 1e-300)) ** LOBE_WEIGHT_POWER, 0.0)
     r = np.where(pos, e_fit / np.where(pos, e, 1.0) - 1.0, 0.0)
+    return w, r
+
+
+def lobe_misfit(e, e_fit, weight):
+    """Σ W (Ê/E − 1)² / Σ W with W = weight (E/E_max)^LOBE_WEIGHT_POWER over E > 0."""
+    w, r = _relative_residuals(e, e_fit, weight)
     return np.sum(w * r * r, 0) / np.maximum(np.sum(w, 0), 1e-300)
 
 
@@ -228,10 +234,7 @@ def noise_misfit(e, e_fit, weight):
     weighted mean square difference of the relative residuals of consecutive samples.
     Consecutive samples are neighbouring LEDs of one gantry step, close in h, so a smooth
     misfit of the prior cancels in their difference and noise does not."""
-    pos = e > 0
-    emax = np.max(np.where(pos, e, 0.0), axis=0, keepdims=True)
-    w = np.where(pos, weight * (np.maximum(e, 0) / np.maximum(emax, 1e-300)) ** LOBE_WEIGHT_POWER, 0.0)
-    r = np.where(pos, e_fit / np.where(pos, e, 1.0) - 1.0, 0.0)
+    w, r = _relative_residuals(e, e_fit, weight)
     wp = np.sqrt(w[1:] * w[:-1])
     return 0.5 * np.sum(wp * (r[1:] - r[:-1]) ** 2, 0) / np.maximum(np.sum(wp, 0), 1e-300)
 
@@ -285,11 +288,10 @@ def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int =
     given, each texel's prior is refitted with that many lobes. ``init`` (N, 2, 6)
     warm-starts the two-lobe fits. Single-lobe texels carry NO_LOBE as their second."""
     n = e.shape[1]
-    two_init = init
 
     def part(sel, k):
         sub = fit_lobes(e[:, sel], weight[:, sel], feats_t[sel], feats_q[:, sel], cos4[:, sel], k,
-                        sweeps=sweeps, init=None if two_init is None or k == 1 else two_init[sel])
+                        sweeps=sweeps, init=None if init is None or k == 1 else init[sel])
         return sub.beta, sub.residual
 
     if counts is None:
@@ -582,16 +584,13 @@ class PartialNDFFit:
                     c.counts = lobe.counts      # the lobe count is chosen once, at η = ETA_START
                     if self.diffuse == "prior":
                         diffuse = self._initial_diffuse(s, c, c.counts == 1, diffuse)
-                        p = 4.0 * (np.where(c.valid[..., None], c.rho - diffuse[None], 0.0)
-                                   @ LUMINANCE) * sig_i * sig_o[None]
+                        _, _, p = self._specular(c, diffuse, sig_i, sig_o)
                 floor = noise_misfit(e, prior_s, self._signal_weight(c, e))
                 eta = self._search_eta(c, p, base, lobe, eta, floor, coarse=(rnd == 1))
             phase = []
             for it in range(self.n_iter):
                 sig_i, sig_o = (np.ones((q, n)), np.ones(n)) if tables is None else c.sigma(tables)
-                spec = np.where(c.valid[..., None], c.rho - diffuse[None], 0.0)
-                y = spec @ LUMINANCE
-                p = 4.0 * y * sig_i * sig_o[None]                     # k_s F̂ D (§5.4)
+                spec, y, p = self._specular(c, diffuse, sig_i, sig_o)
                 fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None])
                 e = p / fres                                          # k_s D at the samples
                 lobe, _, _ = self._prior(c, e, base, lobe)
@@ -622,6 +621,14 @@ class PartialNDFFit:
                                      else np.full(n, lobe.beta.shape[1]))
         self.phase_histories_.append(phases)
         return np.array(history)
+
+    @staticmethod
+    def _specular(c, diffuse, sig_i, sig_o):
+        """ρ_s = ρ − a_d/π (Q, N, 3), its luminance Y and P = 4 Y σ(i) σ(o) = k_s F̂ D
+        at the samples (method.md §5.3-5.4)."""
+        spec = np.where(c.valid[..., None], c.rho - diffuse[None], 0.0)
+        y = spec @ LUMINANCE
+        return spec, y, 4.0 * y * sig_i * sig_o[None]
 
     def _initial_diffuse(self, s: TexelSamples, c: _Chunk, single, current=None):
         """a_d/π to start from (N, 3). For texels whose prior is a ``single`` lobe, with
@@ -670,8 +677,8 @@ class PartialNDFFit:
     def _search_eta(self, c, p, base, lobe, eta, floor, coarse: bool):
         """η per texel (method.md §5.7, with the prior of the module docstring): the
         largest η for which E = P / F̂(η) is explained by the prior to within
-        ETA_TOLERANCE of the best misfit above the noise ``floor`` (the misfit of the
-        data-interpolating table; :func:`conservative_eta`). With ``coarse``: a
+        ETA_TOLERANCE of the best misfit above the noise ``floor`` (:func:`noise_misfit`;
+        :func:`conservative_eta`). With ``coarse``: a
         log-spaced grid over [ETA_FIT_MIN, ETA_MAX], then 9 values spanning the chosen
         one's neighbours; otherwise 9 values around the current η. Every candidate's
         lobes start from the converged ones."""
