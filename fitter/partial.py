@@ -13,12 +13,15 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
 4. Half vectors h_q; each sample estimates P(h_q) = k_s F̂ D(h_q) = 4 Y_q σ(i_q) σ(o)
    (σ = 1 on the first pass). Dividing by F̂(i_q·h_q; η) leaves E_q = k_s D(h_q).
    Splatting: the *ratio* of E_q to a smooth base lobe (below) is splatted bilinearly
-   into the grid and hole-filled by push-pull (Gortler et al. 1996); the table is base ×
-   ratio. A ratio varies far less across a bin than a peaked D, so the bin-centre
-   values are not smeared by the offsets of the samples from the centres.
+   into the grid; the table is base × ratio. A ratio varies far less across a bin than
+   a peaked D, so the bin-centre values are not smeared by the offsets of the samples
+   from the centres. Bins that hold little sample weight (the rig's half vectors leave
+   gaps between LED tracks, widest near the pole where bins are tiny) take the ratio
+   splatted on a raster over the projected disk (h_x, h_y) and filled there by push-pull
+   (Gortler et al. 1996), where neighbouring cells are close in angle everywhere.
    The observed region is the set of bins whose half vector lies in the closure (one
    cell) of the cells of a 2D raster over the projected hemisphere (h_x, h_y) that hold
-   samples; push-pull values are used inside it only. A raster in (h_x, h_y) rather than
+   samples; filled values are used inside it only. A raster in (h_x, h_y) rather than
    in (ring, azimuth) indices keeps the near-pole bins, which are tiny, together.
 5. Iterate: σ(i_q), σ(o) from the current D (the coarse σ table of
    :mod:`microfacet.tables`, looked up bilinearly, exactly as :class:`microfacet.brdf.BRDF`
@@ -82,6 +85,13 @@ ALPHA_MAX = 0.5
 LOBE_GAIN = 0.5
 #: The lobe of no texel (used for the second lobe of a single-lobe texel).
 NO_LOBE = np.array([1e6, 0.0, 0.0, 1e6, 1e6, 0.0])
+#: Cells per side of the raster over the projected disk on which holes in the observed
+#: region are filled (:meth:`PartialNDFFit._fill_holes`); a cell is 1/32 of the disk's
+#: radius (≈ 1.8° near the pole), about the spacing of the rig's half vectors.
+FILL_RASTER = 64
+#: Summed splat weight at which a bin (or raster cell) counts as sampled; below it, its
+#: value blends towards the filled one.
+FULL_WEIGHT = 0.25
 #: η held during the first ``eta_warmup`` passes (a common dielectric).
 ETA_START = 1.5
 #: η search: the largest η whose misfit exceeds the smallest by at most this fraction
@@ -313,11 +323,11 @@ def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int =
     return LobeFit(beta, np.where(two, r2, r1), counts=np.where(two, 2, 1), pair=pair)
 
 
-# -- push-pull (Gortler et al. 1996), periodic in φ ----------------------------------------
+# -- push-pull (Gortler et al. 1996) -------------------------------------------------------
 def push_pull(values, weights):
-    """Fill (N, n_theta, n_phi) ``values`` where ``weights`` (in [0, 1]) are low, from a
-    pyramid of weighted averages (Gortler et al. 1996, 2 × 2 blocks, periodic in φ);
-    bins with weight 1 keep their values. Computed in float32."""
+    """Fill (N, a, b) ``values`` where ``weights`` (in [0, 1]) are low, from a pyramid of
+    weighted averages (Gortler et al. 1996: 2 × 2 blocks down, bilinear up, edges
+    clamped); bins with weight 1 keep their values. Computed in float32."""
     w = np.clip(weights, 0.0, 1.0).astype(np.float32)
     v = np.where(w > 0, values, 0.0).astype(np.float32)
     return _push_pull(v * w, w)
@@ -325,21 +335,96 @@ def push_pull(values, weights):
 
 def _push_pull(vw, w):
     """Push-pull on premultiplied values ``vw`` = v·w; returns the filled v."""
-    n, nt, nphi = w.shape
+    n, na, nb = w.shape
     v = np.where(w > 0, vw / np.maximum(w, 1e-30), 0.0)
-    if nt <= 1 or nphi <= 1:
+    if na <= 1 or nb <= 1:
         return v
-    if nt % 2 or nphi % 2:
-        vw = np.pad(vw, ((0, 0), (0, nt % 2), (0, nphi % 2)))
-        w = np.pad(w, ((0, 0), (0, nt % 2), (0, nphi % 2)))
-    shape = (n, w.shape[1] // 2, 2, w.shape[2] // 2, 2)
-    ws = w.reshape(shape).sum((2, 4))
-    vs = vw.reshape(shape).sum((2, 4))
+    if na % 2 or nb % 2:
+        vw = np.pad(vw, ((0, 0), (0, na % 2), (0, nb % 2)))
+        w = np.pad(w, ((0, 0), (0, na % 2), (0, nb % 2)))
+    ws, vs = _sum2x2(w), _sum2x2(vw)
     clamp = np.minimum(ws, 1.0)
     coarse = _push_pull(vs * (clamp / np.maximum(ws, 1e-30)), clamp)
-    up = np.repeat(np.repeat(coarse, 2, axis=1), 2, axis=2)[:, :nt, :nphi]
-    wf = w[:, :nt, :nphi]
+    # bilinear, not block-constant, so that holes get no steps at block edges
+    up = _upsample2(_upsample2(coarse, 1), 2)[:, :na, :nb]
+    wf = w[:, :na, :nb]
     return wf * v + (1.0 - wf) * up
+
+
+def _sum2x2(a):
+    """Sums of 2 × 2 blocks of (N, 2a, 2b) → (N, a, b)."""
+    return a[:, 0::2, 0::2] + a[:, 1::2, 0::2] + a[:, 0::2, 1::2] + a[:, 1::2, 1::2]
+
+
+def _upsample2(a, axis: int):
+    """Twice as many cells along ``axis`` (1 or 2), linear between cell centres, edges
+    clamped."""
+    pad = [(0, 0)] * 3
+    pad[axis] = (1, 1)
+    p = np.pad(a, pad, mode="edge")
+    take = lambda lo, hi: p[:, lo:hi] if axis == 1 else p[:, :, lo:hi]   # noqa: E731
+    shape = list(a.shape)
+    shape[axis] *= 2
+    out = np.empty(shape, a.dtype)
+    even, odd = ((slice(None), slice(0, None, 2)), (slice(None), slice(1, None, 2))) if axis == 1 else \
+        ((slice(None), slice(None), slice(0, None, 2)), (slice(None), slice(None), slice(1, None, 2)))
+    out[even] = 0.75 * a + 0.25 * take(0, -2)
+    out[odd] = 0.75 * a + 0.25 * take(2, None)
+    return out
+
+
+def disk_stencil(h, raster: int):
+    """Bilinear stencil of unit vectors (..., 3) on a raster × raster grid of cell centres
+    over the projected disk (h_x, h_y) ∈ [−1, 1]²: 4 flat cell indices, 4 weights."""
+    x = np.clip((h[..., :2] + 1.0) * (0.5 * raster) - 0.5, 0.0, raster - 1.0)
+    i0 = np.minimum(np.floor(x).astype(np.int64), raster - 2)
+    f = x - i0
+    (cx, cy), (fx, fy) = np.moveaxis(i0, -1, 0), np.moveaxis(f, -1, 0)
+    idx = (cy * raster + cx, cy * raster + cx + 1, (cy + 1) * raster + cx, (cy + 1) * raster + cx + 1)
+    w = ((1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx)
+    return idx, w
+
+
+@lru_cache(maxsize=4)
+def _bin_disk_stencil(grid: NDFGrid, raster: int):
+    """:func:`disk_stencil` of the grid's bin centres (flat)."""
+    return disk_stencil(grid.centre_directions.reshape(-1, 3), raster)
+
+
+class Splat:
+    """Weighted bilinear splatting of per-sample values (Q, N) of N texels into N grids of
+    ``size`` cells, for a fixed stencil (4 × (Q, N) flat cell indices and weights): the
+    indices are offset per texel once, so each call is one ``bincount`` per sum."""
+
+    def __init__(self, stencil, size: int):
+        idx, w = stencil
+        q, n = idx[0].shape
+        self.n, self.size = n, size
+        self.flat = np.concatenate([(np.arange(n)[None, :] * size + ik).ravel() for ik in idx])
+        self.w = np.concatenate([np.broadcast_to(wk, (q, n)).ravel() for wk in w]).astype(np.float32)
+
+    def __call__(self, values, weights):
+        """Weighted means (0 where no weight) and summed weights, both (N, size)."""
+        wv = self.w * np.tile(np.ravel(weights), 4)
+        den = np.bincount(self.flat, wv, self.n * self.size)
+        num = np.bincount(self.flat, wv * np.tile(np.ravel(values), 4), self.n * self.size)
+        return (np.where(den > 0, num / np.maximum(den, 1e-300), 0.0).reshape(self.n, self.size),
+                den.reshape(self.n, self.size))
+
+
+def fill_on_disk(grid: NDFGrid, splat: Splat, values, weights, raster: int = FILL_RASTER):
+    """Per-sample ``values`` (Q, N) splatted (``splat``, made with :func:`disk_stencil` at
+    ``raster``) on a raster over the projected disk (h_x, h_y), filled by push-pull and
+    looked up bilinearly at the centres of the grid's bins: (N, grid.size). There,
+    neighbouring cells are close in angle everywhere; in (ring, φ) index space the
+    pyramid's blocks near the pole span tens of degrees of θ and would leak the values
+    of one lobe into the gaps of another."""
+    cells, cw = splat(values, weights)
+    n = cells.shape[0]
+    filled = push_pull(cells.reshape(n, raster, raster),
+                       np.minimum(cw / FULL_WEIGHT, 1.0).reshape(n, raster, raster)).reshape(n, -1)
+    idx, w = _bin_disk_stencil(grid, raster)
+    return sum(wk[None] * filled[:, ik] for ik, wk in zip(idx, w))
 
 
 # -- the observed region -------------------------------------------------------------------
@@ -442,10 +527,11 @@ class _Chunk:
     feats_t: np.ndarray     # (N, Q, 6)
     feats_q: np.ndarray     # (Q, N, 6)
     cos4: np.ndarray        # (Q, N)
-    stencil: tuple          # 4 × (Q, N) flat bins, 4 × (Q, N) weights
+    splat: Splat            # bilinear, into the NDF grid
     sigma: SigmaLookup
     region: np.ndarray      # (N, size) bool
     sampled: np.ndarray     # (N, size) bool
+    splat_disk: Splat       # into the FILL_RASTER raster over the projected disk
     counts: np.ndarray | None = None   # (N,) lobes per texel, once chosen (n_lobes="auto")
 
 
@@ -541,19 +627,12 @@ class PartialNDFFit:
         valid = s.valid & (wi[..., 2] > 0) & (h[..., 2] > 0)
         feats, cos4 = slope_features(h)
         idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
-        n = s.n_texels
-        flat = [(np.arange(n)[None, :] * g.size + ik)[valid] for ik in idx]
-        wsum = sum(np.bincount(f, wk[valid], n * g.size) for f, wk in zip(flat, w))
+        splat = Splat((idx, w), g.size)
+        _, wsum = splat(np.zeros(valid.shape), valid.astype(np.float64))
         return _Chunk(s.rho.astype(np.float64), valid, h, cos_d,
-                      np.ascontiguousarray(feats.transpose(1, 0, 2)), feats, cos4, (idx, w),
+                      np.ascontiguousarray(feats.transpose(1, 0, 2)), feats, cos4, splat,
                       SigmaLookup(g, wi, wo), observed_region(g, h, valid, self.raster, self.close),
-                      wsum.reshape(n, g.size) > 0)
-
-    def _lookup(self, c: _Chunk, tables):
-        """Bilinear D (Q, N) of flat tables (N, size) at the samples' half vectors."""
-        idx, w = c.stencil
-        n = np.arange(tables.shape[0])[None, :]
-        return sum(wk * tables[n, ik] for ik, wk in zip(idx, w))
+                      wsum > 0, Splat(disk_stencil(h, FILL_RASTER), FILL_RASTER ** 2))
 
     def _initial_tables(self, n):
         if self.init is None:
@@ -731,12 +810,8 @@ class PartialNDFFit:
         use = c.valid & (prior_s > 0)
         ratio = np.where(use, e / np.where(use, prior_s, 1.0), 0.0)
         sw = self._signal_weight(c, e) * use
-        idx, w = c.stencil
-        flat = [(np.arange(n)[None, :] * g.size + ik)[use] for ik in idx]
-        num = sum(np.bincount(f, (wk * sw * ratio)[use], n * g.size) for f, wk in zip(flat, w))
-        den = sum(np.bincount(f, (wk * sw)[use], n * g.size) for f, wk in zip(flat, w))
-        filled = push_pull(np.where(den > 0, num / np.maximum(den, 1e-300), 0.0).reshape(n, *g.shape),
-                           np.minimum(den / 0.25, 1.0).reshape(n, *g.shape)).reshape(n, g.size)
+        polar, den = c.splat(ratio, sw)
+        filled = self._fill_holes(c, polar, np.minimum(den / FULL_WEIGHT, 1.0), ratio, sw)
         has = filled > 0
         ratio_b = np.where(c.region & has, filled, 1.0)
         tables = np.maximum(prior_b * ratio_b, 0.0)
@@ -749,6 +824,11 @@ class PartialNDFFit:
             tables = np.where(r, tables, scale[:, None] * base)
         ks_y = tables @ g.normalisation_weights
         return tables / np.maximum(ks_y, 1e-300)[:, None], ks_y, prior_s
+
+    def _fill_holes(self, c, polar, weight, ratio, sw):
+        """Bins of little sample weight (``weight`` < 1) blend towards the ratio filled
+        over the projected disk (:func:`fill_on_disk`)."""
+        return weight * polar + (1.0 - weight) * fill_on_disk(self.grid, c.splat_disk, ratio, sw)
 
     @staticmethod
     def _chroma(spec, y, valid):

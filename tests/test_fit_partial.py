@@ -7,8 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from fitter.partial import (PartialNDFFit, conservative_eta, masked_quantile, noise_misfit, push_pull,
-                            refit)
+from fitter.partial import (PartialNDFFit, Splat, conservative_eta, disk_stencil, fill_on_disk,
+                            masked_quantile, noise_misfit, push_pull, refit)
 from fitter.samples import extract_samples, reference_samples
 from microfacet.analytic import make_ndf
 from microfacet.capture import Manifest
@@ -292,8 +292,25 @@ def test_push_pull_keeps_known_values_and_fills_holes():
     truth = (1 + t + 0.3 * np.cos(p))[None]
     w = (rng.random((1, 32, 96)) < 0.3).astype(float)
     out = push_pull(truth * w, w)
-    np.testing.assert_allclose(out[w > 0], truth[w > 0])
-    assert np.abs(out / truth - 1).max() < 0.15
+    np.testing.assert_allclose(out[w > 0], truth[w > 0], rtol=1e-6)
+    err = np.abs(out / truth - 1)
+    assert err.max() < 0.12 and err.mean() < 0.01     # bilinear pull (block-constant: 0.016)
+
+
+def test_fill_on_disk_takes_gaps_near_the_pole_from_their_angular_neighbours():
+    """Samples on tracks of constant h_y (as a row of LEDs gives) with a gap between two
+    tracks that crosses the pole; the value is 1 within 15° of the pole and 3 beyond.
+    Bins in the gap near the pole must get ≈ 1 from the tracks beside them, although in
+    (ring, φ) index space they neighbour the far bins."""
+    g = DEFAULT_GRID
+    hx, hy = np.meshgrid(np.linspace(-0.6, 0.6, 121), np.r_[np.arange(-0.6, -0.03, 0.03), np.arange(0.06, 0.6, 0.03)])
+    h = np.stack([hx.ravel(), hy.ravel(), np.sqrt(1 - hx.ravel() ** 2 - hy.ravel() ** 2)], -1)[:, None]
+    value = np.where(h[..., 2] > np.cos(np.radians(15)), 1.0, 3.0)
+    filled = fill_on_disk(g, Splat(disk_stencil(h, 64), 64 * 64), value, np.ones(value.shape))[0]
+    c = g.centre_directions.reshape(-1, 3)
+    gap = (np.abs(c[:, 1]) < 0.03) & (c[:, 2] > np.cos(np.radians(10)))
+    assert gap.sum() > 50
+    assert np.abs(filled[gap] - 1.0).max() < 0.05
 
 
 def test_masked_quantile_matches_numpy():
