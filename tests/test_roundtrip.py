@@ -12,7 +12,8 @@ from fitter.cli import cli, main
 from fitter.novel_views import scene_xml, write_scene_assets
 from fitter.roundtrip import (DEFAULT_GT, FIT, GroundTruth, RoundTripConfig, closed_form_capture,
                               load_ground_truth, mitsuba_brdf, mitsuba_capture, rig_manifest,
-                              split_lights)
+                              run_roundtrip, split_lights)
+from fitter.roundtrip_cli import DEMO_RIG
 from fitter.samples import extract_samples
 from microfacet.exr import FormatError, read_channel
 from microfacet.procedural import tabulate_material
@@ -110,6 +111,19 @@ def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
         assert (out / png).stat().st_size > 5000 and png in html
     assert (out / "scenes" / "sphere_point_tabulated.xml").is_file()
     assert rep["ndf_errors"]["observed_bins"] < 0.1
+
+
+def test_demo_rig_satin_held_out_lights_reach_40_db(tmp_path):
+    """Must-show 2 in the demo's own rig geometry (the default satin brushed in circles,
+    12 × 12 texels, closed-form capture): held-out lights ≥ 40 dB. Texels whose lobes the
+    45° camera sees only in part need the gaps between LED tracks filled from their
+    angular neighbours (fitter.partial.fill_on_disk); filled in (ring, φ) index space
+    they gave 37-38 dB."""
+    cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
+                          progress=False)
+    held = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)["held_out_lights"]
+    assert held[FIT]["psnr"] >= 40.0
+    assert held[FIT]["psnr"] > max(held[n]["psnr"] for n in ("Ward iso", "Ward aniso", "GGX aniso")) + 10.0
 
 
 def test_roundtrip_through_the_rig(tmp_path):
