@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from microfacet import analytic, ops
-from microfacet.exr import FormatError, read_channel, replace_folder, write_exr
+from microfacet.exr import FormatError, read_channel, read_format_json, replace_folder, write_exr
 from microfacet.grid import DEFAULT_GRID, NDFGrid, rotate_z
 from microfacet.material import Material
 
@@ -453,14 +453,11 @@ class WardMaps:
     def load(cls, folder) -> "WardMaps":
         folder = Path(folder)
         meta_path = folder / "ward.json"
-        if not meta_path.is_file():
-            raise FormatError(meta_path, "file is missing (not a Ward parameter folder?)")
+        meta = read_format_json(meta_path, WARD_FORMAT, None, "Ward parameter file",
+                                missing="file is missing (not a Ward parameter folder?)")
         try:
-            meta = json.loads(meta_path.read_text())
-            if meta.get("format") != WARD_FORMAT:
-                raise FormatError(meta_path, f"not a Ward parameter file (format {meta.get('format')!r})")
             h, w = int(meta["texels"]["height"]), int(meta["texels"]["width"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        except (KeyError, TypeError, ValueError) as e:
             raise FormatError(meta_path, f"bad or missing field ({e})") from e
         maps = cls(read_channel(folder / "albedo.exr", "RGB", (h, w, 3)),
                    read_channel(folder / "ks.exr", "RGB", (h, w, 3)),

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .exr import FormatError, atomic_path, read_channel
+from .exr import FormatError, atomic_path, read_channel, read_format_json
 
 FORMAT_NAME = "microfacet-capture"
 FORMAT_VERSION = 1
@@ -160,17 +160,8 @@ class Manifest:
     @classmethod
     def load(cls, folder) -> "Manifest":
         path = Path(folder) / "manifest.json"
-        if not path.is_file():
-            raise FormatError(path, "file is missing (not a capture folder?)")
-        try:
-            d = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise FormatError(path, f"not valid JSON ({e})") from e
-        if d.get("format") != FORMAT_NAME:
-            raise FormatError(path, f"not a capture manifest (format {d.get('format')!r})")
-        if d.get("version") != FORMAT_VERSION:
-            raise FormatError(path, f"unknown manifest version {d.get('version')!r} "
-                                    f"(this build reads version {FORMAT_VERSION})")
+        d = read_format_json(path, FORMAT_NAME, FORMAT_VERSION, "capture manifest",
+                             missing="file is missing (not a capture folder?)")
         try:
             m = cls(camera=Camera.from_json(d["camera"]),
                     sample=Sample(tuple(d["sample"]["size"]), tuple(d["sample"]["texels"])),

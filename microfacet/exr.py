@@ -1,6 +1,7 @@
 """Reading and writing EXR files, atomically, with errors that name the file."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -17,6 +18,27 @@ class FormatError(ValueError):
         super().__init__(f"{path}: {problem}")
         self.path = Path(path)
         self.problem = problem
+
+
+def read_format_json(path, format_name: str, version: int | None, what: str,
+                     missing: str = "file is missing") -> dict:
+    """The JSON header of one of our folders (material.json, manifest.json, ward.json),
+    checked: present (else ``missing``), valid JSON, of format ``format_name`` (else
+    "not a ``what``") and, if given, of ``version``. Errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, missing)
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise FormatError(path, f"not valid JSON ({e})") from e
+    fmt = d.get("format") if isinstance(d, dict) else None
+    if fmt != format_name:
+        raise FormatError(path, f"not a {what} (format {fmt!r})")
+    if version is not None and d.get("version") != version:
+        raise FormatError(path, f"unknown {what} version {d.get('version')!r} "
+                                f"(this build reads version {version})")
+    return d
 
 
 def atomic_path(path: Path):

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .exr import FormatError, read_channel, read_exr, replace_folder, write_exr
+from .exr import FormatError, read_channel, read_exr, read_format_json, replace_folder, write_exr
 from .grid import NDFGrid
 
 FORMAT_NAME = "tabulated-microfacet-material"
@@ -183,17 +183,7 @@ class Material:
         meta_path = folder / "material.json"
         if not folder.is_dir():
             raise FormatError(folder, "material folder does not exist")
-        if not meta_path.is_file():
-            raise FormatError(meta_path, "file is missing")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as e:
-            raise FormatError(meta_path, f"not valid JSON ({e})") from e
-        if meta.get("format") != FORMAT_NAME:
-            raise FormatError(meta_path, f"not a material file (format {meta.get('format')!r})")
-        if meta.get("version") != FORMAT_VERSION:
-            raise FormatError(meta_path, f"unknown format version {meta.get('version')!r} "
-                                         f"(this build reads version {FORMAT_VERSION})")
+        meta = read_format_json(meta_path, FORMAT_NAME, FORMAT_VERSION, "material file")
         try:
             grid = NDFGrid.from_json(meta["grid"])
             w, h = int(meta["texels"]["width"]), int(meta["texels"]["height"])

@@ -135,7 +135,10 @@ def test_ward_maps_roundtrip_and_errors(tmp_path):
     back = WardMaps.load(tmp_path / "w")
     assert np.allclose(back.alpha_v, 0.3)
     (tmp_path / "w" / "ward.json").write_text("{")
-    with pytest.raises(FormatError, match="ward.json"):
+    with pytest.raises(FormatError, match="ward.json: not valid JSON"):
+        WardMaps.load(tmp_path / "w")
+    (tmp_path / "w" / "ward.json").write_text('{"format": "other"}')
+    with pytest.raises(FormatError, match=r"ward.json: not a Ward parameter file \(format 'other'\)$"):
         WardMaps.load(tmp_path / "w")
     with pytest.raises(FormatError, match="missing"):
         WardMaps.load(tmp_path / "nothing")

@@ -116,7 +116,7 @@ def test_integrity_check_names_bad_images(tmp_path, reference_capture):
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda d: d.update(version=7), "unknown manifest version 7"),
+    (lambda d: d.update(version=7), "unknown capture manifest version 7"),
     (lambda d: d.update(format="other"), "not a capture manifest"),
     (lambda d: d["camera"].pop("fx"), "bad or missing field"),
     (lambda d: d["images"][0].update(intensity=[0, 0, 0]), "intensity must be positive"),
