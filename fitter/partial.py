@@ -80,6 +80,11 @@ ALPHA_MAX_SINGLE = 1.0
 #: Widest lobe of a mixture: with two lobes a broad one trades off against the other lobe
 #: and the diffuse term, so each is held narrower.
 ALPHA_MAX = 0.5
+#: A single-lobe prior wider than this (GGX √(α_u α_v)) keeps the diffuse albedo of the
+#: GGX fit (:meth:`PartialNDFFit._hold_broad`): the synthetic α = 0.7 GGX is where the
+#: fixed point of a_d was seen to fail. For scale: the prior of paper_white is ≈ 0.6,
+#: a single lobe fitted over the two lobes of the demo satin ≤ 0.4, vinyl ≈ 0.1.
+BROAD_LOBE = 0.5
 #: ``n_lobes="auto"``: a texel gets the two-lobe prior only where it has less than this
 #: fraction of the single lobe's misfit.
 LOBE_GAIN = 0.5
@@ -196,6 +201,16 @@ def _positive_lobe(beta, y_min, alpha_max=None):
     y0 = np.maximum(beta[:, 0] - vertex, y_min / np.sqrt(2.0))
     c0 = y0 + vertex
     return np.column_stack([c0, lin, a[:, 0, 0], a[:, 1, 1], 2.0 * a[:, 0, 1]])
+
+
+def lobe_width(beta) -> np.ndarray:
+    """GGX width √(α_u α_v) of lobes β (N, 6) made proper by :func:`_positive_lobe`:
+    X·β = y₀ (1 + (s − s₀)ᵀ A' (s − s₀)) with A' = diag(1/α²), so α_u α_v = y₀ / √det(y₀A')."""
+    a = np.stack([np.stack([beta[:, 3], 0.5 * beta[:, 5]], -1),
+                  np.stack([0.5 * beta[:, 5], beta[:, 4]], -1)], -2)
+    centre = -0.5 * np.linalg.solve(a, beta[:, 1:3, None])[..., 0]
+    y0 = beta[:, 0] - np.einsum("ni,nij,nj->n", centre, a, centre)
+    return np.sqrt(np.maximum(y0, 0.0) / np.sqrt(np.maximum(np.linalg.det(a), 1e-300)))
 
 
 def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
@@ -532,6 +547,7 @@ class _Chunk:
     region: np.ndarray      # (N, size) bool
     sampled: np.ndarray     # (N, size) bool
     splat_disk: Splat       # into the FILL_RASTER raster over the projected disk
+    ggx_diffuse: np.ndarray  # (N, 3) a_d/π of the GGX fit (NaN where not fitted)
     counts: np.ndarray | None = None   # (N,) lobes per texel, once chosen (n_lobes="auto")
 
 
@@ -632,7 +648,8 @@ class PartialNDFFit:
         return _Chunk(s.rho.astype(np.float64), valid, h, cos_d,
                       np.ascontiguousarray(feats.transpose(1, 0, 2)), feats, cos4, splat,
                       SigmaLookup(g, wi, wo), observed_region(g, h, valid, self.raster, self.close),
-                      wsum > 0, Splat(disk_stencil(h, FILL_RASTER), FILL_RASTER ** 2))
+                      wsum > 0, Splat(disk_stencil(h, FILL_RASTER), FILL_RASTER ** 2),
+                      np.full((s.n_texels, 3), np.nan))
 
     def _initial_tables(self, n):
         if self.init is None:
@@ -650,6 +667,7 @@ class PartialNDFFit:
         q, n = c.valid.shape
         ok = c.valid.sum(0) >= self.min_samples
         diffuse = self._initial_diffuse(s, c, np.full(n, self.n_lobes == 1))
+        hold = np.zeros(n, bool)
         base = None if base_tables is None else self._normalised(base_tables, n)
         tables = self._initial_tables(n)
         if tables is None and base is not None:
@@ -659,11 +677,15 @@ class PartialNDFFit:
         rounds = 1 if self.eta is not None else 1 + self.eta_rounds
         for rnd in range(rounds):
             if rnd > 0:
-                if lobe.counts is not None and c.counts is None:
-                    c.counts = lobe.counts      # the lobe count is chosen once, at η = ETA_START
-                    if self.diffuse == "prior":
+                if rnd == 1 and self.diffuse == "prior":
+                    if lobe.counts is not None:
+                        c.counts = lobe.counts      # the lobe count is chosen once, at η = ETA_START
                         diffuse = self._initial_diffuse(s, c, c.counts == 1, diffuse)
-                        _, _, p = self._specular(c, diffuse, sig_i, sig_o)
+                    single = c.counts == 1 if c.counts is not None else np.full(n, lobe.beta.shape[1] == 1)
+                    hold, diffuse = self._hold_broad(c, lobe, single, diffuse)
+                    _, _, p = self._specular(c, diffuse, sig_i, sig_o)
+                elif rnd == 1 and lobe.counts is not None:
+                    c.counts = lobe.counts
                 floor = noise_misfit(e, prior_s, self._signal_weight(c, e))
                 eta = self._search_eta(c, p, base, lobe, eta, floor, coarse=(rnd == 1))
             phase = []
@@ -682,7 +704,7 @@ class PartialNDFFit:
                 chroma = self._chroma(spec, y, c.valid)
                 ks = ks_y[:, None] * chroma
                 if self.diffuse == "prior":
-                    diffuse = self._diffuse(c, prior_s, chroma, eta, sig_i, sig_o)
+                    diffuse = np.where(hold[:, None], diffuse, self._diffuse(c, prior_s, chroma, eta, sig_i, sig_o))
                 if phase and phase[-1] < self.tol:
                     break
             history += phase
@@ -712,13 +734,14 @@ class PartialNDFFit:
     def _initial_diffuse(self, s: TexelSamples, c: _Chunk, single, current=None):
         """a_d/π to start from (N, 3). For texels whose prior is a ``single`` lobe, with
         ``diffuse_start`` "ggx": the albedo of a per-texel anisotropic GGX fit
-        (fitter.baselines), whose rigid lobe separates a broad lobe from the diffuse part
-        where the fixed point of :meth:`_diffuse` moves a_d only slowly (α ≳ 0.5: from a
-        percentile start, k_s of an α = 0.7 GGX was 27 % off after the iterations). For
-        the others (GGX cannot fit a satin's two lobes): ``current``, or a low
-        percentile of ρ (method.md §5.2). With "auto" lobes the single-lobe texels
-        restart from the GGX albedo once their count is chosen (end of round 0); a GGX
-        start before the choice misleads it on satin texels."""
+        (fitter.baselines, kept in ``c.ggx_diffuse``), whose rigid lobe separates a
+        broad lobe from the diffuse part where the fixed point of :meth:`_diffuse` moves
+        a_d only slowly (from a percentile start, k_s of an α = 0.7 GGX was 27 % off
+        after the iterations; see also :meth:`_hold_broad`). For the others (GGX cannot
+        fit a satin's two lobes): ``current``, or a low percentile of ρ (method.md §5.2).
+        With "auto" lobes the single-lobe texels restart from the GGX albedo once their
+        count is chosen (end of round 0); a GGX start before the choice misleads it on
+        satin texels."""
         if current is None:
             current = np.stack([masked_quantile(c.rho[..., k], c.valid, self.diffuse_percentile / 100)
                                 for k in range(3)], -1)
@@ -727,8 +750,17 @@ class PartialNDFFit:
             from .baselines import AnisotropicGGX
 
             ggx = AnisotropicGGX().fit(s.subset(np.flatnonzero(single)))
-            d[single] = np.maximum(np.nan_to_num(ggx.params_["albedo"] / np.pi), 0.0)
+            d[single] = c.ggx_diffuse[single] = np.maximum(np.nan_to_num(ggx.params_["albedo"] / np.pi), 0.0)
         return d
+
+    def _hold_broad(self, c: _Chunk, lobe: LobeFit, single, diffuse):
+        """Texels whose prior is a ``single`` lobe at least BROAD_LOBE wide, with a GGX
+        albedo: there the dimmest samples still hold much of the lobe, and the fixed
+        point of :meth:`_diffuse` cannot split it from a_d (its a_d drifts, and k_s with
+        it, along a flat valley of the misfit). Those texels hold the GGX albedo, whose
+        rigid lobe shape makes the split: returns the mask and the diffuse with it."""
+        hold = single & (lobe_width(lobe.beta[:, 0]) > BROAD_LOBE) & np.isfinite(c.ggx_diffuse[:, 0])
+        return hold, np.where(hold[:, None], c.ggx_diffuse, diffuse)
 
     def _normalised(self, tables, n):
         """Tables (n, size) normalised; all-zero or non-finite ones (e.g. a texel that

@@ -108,12 +108,13 @@ def test_broad_lobe_keeps_its_eta(tmp_path):
     s = extract_samples(_capture(tmp_path / "broad", mat, (3, 3)))
     fit = PartialNDFFit(n_lobes="auto").fit(s)
     e = _errors(fit, s, mat)
-    print(f"\nbroad GGX: η {fit.eta_.round(3)}, D err max {e['ndf'].max():.4f}, k_s {e['ks'].max():.4f}")
+    print(f"\nbroad GGX: η {fit.eta_.round(3)}, D err max {e['ndf'].max():.4f}, k_s {e['ks'].max():.4f}, "
+          f"albedo {e['albedo'].max():.4f}")
     assert np.all(fit.lobe_count_ == 1)
     assert e["eta"].max() < 0.1
-    # a_d and a broad lobe trade off, and the fixed point moves a_d slowly: k_s is the
-    # weakest number here (2 % from the GGX start with --lobes 1, 9 % with auto)
-    assert e["ndf"].max() < 0.05 and e["ks"].max() < 0.12 and e["albedo"].max() < 0.05
+    # a_d and a broad lobe trade off along a flat valley of the misfit; the texels hold
+    # the GGX fit's a_d (BROAD_LOBE). Left to the fixed point of a_d: k_s 9 %, D 2.5 %.
+    assert e["ndf"].max() < 0.02 and e["ks"].max() < 0.03 and e["albedo"].max() < 0.02
 
 
 def test_auto_lobes_choose_what_the_data_support(tmp_path):
