@@ -8,6 +8,8 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
    single-lobe texels the albedo of an anisotropic GGX fit, see _initial_diffuse); afterwards
    the median of ρ_q − (predicted specular), which is unbiased under symmetric noise and
    exact without noise (GGX-like lobes have long tails, so min_q ρ_q is biased high).
+   Single-lobe texels with a broad prior (wider than BROAD_LOBE) keep the GGX albedo:
+   there a_d and the lobe are not separable by the dim samples (_hold_broad).
 3. Specular: ρ_s = ρ − a_d/π, reduced to luminance Y (Rec. 709 weights) for the NDF;
    its RGB ratio gives the colour of k_s.
 4. Half vectors h_q; each sample estimates P(h_q) = k_s F̂ D(h_q) = 4 Y_q σ(i_q) σ(o)
@@ -85,6 +87,10 @@ ALPHA_MAX = 0.5
 #: fixed point of a_d was seen to fail. For scale: the prior of paper_white is ≈ 0.6,
 #: a single lobe fitted over the two lobes of the demo satin ≤ 0.4, vinyl ≈ 0.1.
 BROAD_LOBE = 0.5
+#: ... and only where that lobe explains the data: :func:`lobe_misfit` below this
+#: (a relative RMS misfit of ≈ 20 %). Paper's is ≈ 0.003; a single lobe stretched over
+#: the two lobes of a satin texel ≈ 0.5.
+BROAD_LOBE_MISFIT = 0.05
 #: ``n_lobes="auto"``: a texel gets the two-lobe prior only where it has less than this
 #: fraction of the single lobe's misfit.
 LOBE_GAIN = 0.5
@@ -754,12 +760,16 @@ class PartialNDFFit:
         return d
 
     def _hold_broad(self, c: _Chunk, lobe: LobeFit, single, diffuse):
-        """Texels whose prior is a ``single`` lobe at least BROAD_LOBE wide, with a GGX
-        albedo: there the dimmest samples still hold much of the lobe, and the fixed
-        point of :meth:`_diffuse` cannot split it from a_d (its a_d drifts, and k_s with
-        it, along a flat valley of the misfit). Those texels hold the GGX albedo, whose
-        rigid lobe shape makes the split: returns the mask and the diffuse with it."""
-        hold = single & (lobe_width(lobe.beta[:, 0]) > BROAD_LOBE) & np.isfinite(c.ggx_diffuse[:, 0])
+        """Texels whose prior is a ``single`` lobe wider than BROAD_LOBE that explains
+        their data (misfit < BROAD_LOBE_MISFIT), with a GGX albedo: there the dimmest
+        samples still hold much of the lobe, and the fixed point of :meth:`_diffuse`
+        cannot split it from a_d (a_d drifts, and k_s with it, along a flat valley of
+        the misfit). Those texels hold the GGX albedo, whose rigid lobe shape makes the
+        split: returns the mask and the diffuse with it. A single lobe stretched over
+        two (a satin texel that looks single from this view) fits badly, and there the
+        GGX albedo is no better than the fixed point."""
+        hold = (single & (lobe_width(lobe.beta[:, 0]) > BROAD_LOBE) & (lobe.residual < BROAD_LOBE_MISFIT)
+                & np.isfinite(c.ggx_diffuse[:, 0]))
         return hold, np.where(hold[:, None], c.ggx_diffuse, diffuse)
 
     def _normalised(self, tables, n):

@@ -117,6 +117,28 @@ def test_broad_lobe_keeps_its_eta(tmp_path):
     assert e["ndf"].max() < 0.02 and e["ks"].max() < 0.03 and e["albedo"].max() < 0.02
 
 
+def test_only_broad_lobes_that_fit_hold_the_ggx_albedo():
+    """_hold_broad: a single lobe wider than BROAD_LOBE holds the GGX albedo only where
+    it explains the data; a narrow lobe, a badly fitting broad one (one lobe stretched
+    over a satin's two), a two-lobe texel or one without a GGX fit keep their own."""
+    from types import SimpleNamespace
+
+    from fitter.partial import BROAD_LOBE_MISFIT, LobeFit, lobe_width
+
+    def lobe(alpha):        # an isotropic GGX lobe of width alpha, peak 1 at the pole
+        return [1.0, 0.0, 0.0, 1.0 / alpha ** 2, 1.0 / alpha ** 2, 0.0]
+
+    beta = np.array([[lobe(a)] for a in (0.7, 0.2, 0.7, 0.7, 0.7)])
+    np.testing.assert_allclose(lobe_width(beta[:, 0]), [0.7, 0.2, 0.7, 0.7, 0.7])
+    fit = LobeFit(beta, np.array([0.003, 0.003, 10 * BROAD_LOBE_MISFIT, 0.003, 0.003]))
+    ggx = np.full((5, 3), 0.2)
+    ggx[4] = np.nan
+    single = np.array([True, True, True, False, True])
+    hold, d = PartialNDFFit()._hold_broad(SimpleNamespace(ggx_diffuse=ggx), fit, single, np.full((5, 3), 0.1))
+    assert hold.tolist() == [True, False, False, False, False]
+    np.testing.assert_allclose(d[:, 0], [0.2, 0.1, 0.1, 0.1, 0.1])
+
+
 def test_auto_lobes_choose_what_the_data_support(tmp_path):
     """``n_lobes="auto"``: one lobe for a GGX texel, two for a satin texel whose two
     thread lobes both lie in the observed patch, and the same fit as the fixed choice."""
