@@ -378,20 +378,13 @@ def _sum2x2(a):
 
 
 def _upsample2(a, axis: int):
-    """Twice as many cells along ``axis`` (1 or 2), linear between cell centres, edges
-    clamped."""
-    pad = [(0, 0)] * 3
-    pad[axis] = (1, 1)
-    p = np.pad(a, pad, mode="edge")
-    take = lambda lo, hi: p[:, lo:hi] if axis == 1 else p[:, :, lo:hi]   # noqa: E731
-    shape = list(a.shape)
-    shape[axis] *= 2
-    out = np.empty(shape, a.dtype)
-    even, odd = ((slice(None), slice(0, None, 2)), (slice(None), slice(1, None, 2))) if axis == 1 else \
-        ((slice(None), slice(None), slice(0, None, 2)), (slice(None), slice(None), slice(1, None, 2)))
-    out[even] = 0.75 * a + 0.25 * take(0, -2)
-    out[odd] = 0.75 * a + 0.25 * take(2, None)
-    return out
+    """Twice as many cells along ``axis``, linear between cell centres, edges clamped."""
+    a = np.moveaxis(a, axis, -1)
+    p = np.concatenate([a[..., :1], a, a[..., -1:]], -1)
+    out = np.empty(a.shape[:-1] + (2 * a.shape[-1],), a.dtype)
+    out[..., 0::2] = 0.75 * a + 0.25 * p[..., :-2]
+    out[..., 1::2] = 0.75 * a + 0.25 * p[..., 2:]
+    return np.moveaxis(out, -1, axis)
 
 
 def disk_stencil(h, raster: int):
