@@ -676,24 +676,24 @@ class PartialNDFFit:
         rounds = 1 if self.eta is not None else 1 + self.eta_rounds
         for rnd in range(rounds):
             if rnd > 0:
-                if rnd == 1 and self.diffuse == "prior":
+                if rnd == 1:
                     if lobe.counts is not None:
                         c.counts = lobe.counts      # the lobe count is chosen once, at η = ETA_START
-                        diffuse = self._initial_diffuse(s, c, c.counts == 1, diffuse)
-                    single = c.counts == 1 if c.counts is not None else np.full(n, lobe.beta.shape[1] == 1)
-                    hold, diffuse = self._hold_broad(c, lobe, single, diffuse)
-                    _, _, p = self._specular(c, diffuse, sig_i, sig_o)
-                elif rnd == 1 and lobe.counts is not None:
-                    c.counts = lobe.counts
+                    if self.diffuse == "prior":
+                        single = c.counts == 1 if c.counts is not None else np.full(n, lobe.beta.shape[1] == 1)
+                        if c.counts is not None:
+                            diffuse = self._initial_diffuse(s, c, single, diffuse)
+                        hold, diffuse = self._hold_broad(c, lobe, single, diffuse)
+                        _, _, p = self._specular(c, diffuse, sig_i, sig_o)
                 floor = noise_misfit(e, prior_s, self._signal_weight(c, e))
-                eta = self._search_eta(c, p, base, lobe, eta, floor, coarse=(rnd == 1))
+                eta = self._search_eta(c, p, lobe, eta, floor, coarse=(rnd == 1))
             phase = []
             for it in range(self.n_iter):
                 sig_i, sig_o = (np.ones((q, n)), np.ones(n)) if tables is None else c.sigma(tables)
                 spec, y, p = self._specular(c, diffuse, sig_i, sig_o)
                 fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None])
                 e = p / fres                                          # k_s D at the samples
-                lobe, _, _ = self._prior(c, e, base, lobe)
+                lobe = self._prior(c, e, lobe)
                 tables_new, ks_y, prior_s = self._tabulate(c, e, lobe, base)
                 tables_new = np.where(ok[:, None], tables_new, self._default[None])
                 if prev is not None:
@@ -788,7 +788,7 @@ class PartialNDFFit:
         r = e / np.maximum(emax, 1e-300)
         return np.where(c.valid & (r > SIGNAL_FLOOR), np.clip(r / 0.01, 0.0, 1.0), 0.0)
 
-    def _search_eta(self, c, p, base, lobe, eta, floor, coarse: bool):
+    def _search_eta(self, c, p, lobe, eta, floor, coarse: bool):
         """η per texel (method.md §5.7, with the prior of the module docstring): the
         largest η for which E = P / F̂(η) is explained by the prior to within
         ETA_TOLERANCE of the best misfit above the noise ``floor`` (:func:`noise_misfit`;
@@ -802,26 +802,24 @@ class PartialNDFFit:
         centre = np.log(eta - 1.0)
         if coarse:
             t = np.repeat(t_coarse[:, None], n, 1)
-            res, _ = self._eta_residuals(c, p, base, t, lobe)
+            res = self._eta_residuals(c, p, t, lobe)
             centre = conservative_eta(t, res, self.eta_tolerance, floor, refine=False)
         t = centre[None] + np.linspace(-step, step, 9)[:, None]
-        res, _ = self._eta_residuals(c, p, base, t, lobe)
+        res = self._eta_residuals(c, p, t, lobe)
         return np.clip(1.0 + np.exp(conservative_eta(t, res, self.eta_tolerance, floor)),
                        ETA_FIT_MIN, ETA_MAX)
 
-    def _eta_residuals(self, c, p, base, t, warm):
-        """Misfit of the prior for η = 1 + exp(t), t (K, N) per texel: (K, N), and the
-        K priors."""
-        res, lobes = np.empty(t.shape), []
+    def _eta_residuals(self, c, p, t, warm):
+        """Misfit of the prior for η = 1 + exp(t), t (K, N) per texel: (K, N)."""
+        res = np.empty(t.shape)
         for k in range(len(t)):
             fres = ops.fresnel_normalised(ops.NP, c.cos_d, 1.0 + np.exp(t[k])[None])
-            lobe, _, res[k] = self._prior(c, p / fres, base, warm, search=True)
-            lobes.append(lobe)
-        return res, lobes
+            res[k] = self._prior(c, p / fres, warm, search=True).residual
+        return res
 
-    def _prior(self, c, e, base, warm=None, search=False):
+    def _prior(self, c, e, warm=None, search=False) -> LobeFit:
         """The shape prior for estimates ``e`` = k_s D at the samples: fitted lobes
-        (warm-started from ``warm``) and their misfit (:func:`lobe_misfit`). The same
+        (warm-started from ``warm``) with their misfit (:func:`lobe_misfit`). The same
         prior serves in :func:`refit`; the completed tables there only supply σ and the
         unobserved bins (see :meth:`_tabulate`)."""
         w = self._signal_weight(c, e)
@@ -832,7 +830,7 @@ class PartialNDFFit:
         else:
             lobe = fit_lobes(e, w, c.feats_t, c.feats_q, c.cos4, self.n_lobes, sweeps=sweeps,
                              init=None if warm is None else warm.beta)
-        return lobe, None, lobe.residual
+        return lobe
 
     def _tabulate(self, c, e, lobe, base):
         """Table of k_s D: prior × push-pulled ratio inside the observed region, the prior
