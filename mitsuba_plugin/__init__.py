@@ -43,14 +43,17 @@ def set_variant(name: str | None = None) -> str:
             not os.environ.get("DRJIT_LIBLLVM_PATH"):
         raise RuntimeError(llvm._advice())
     mi.set_variant(name)
-    # The BSDF class derives from this variant's mi.BSDF: (re)define it now.
-    # the shared base first, then tabulated_microfacet and the Ward baseline
-    for name in ("texel_bsdf", "bsdf", "ward"):
-        module = sys.modules.get(f"{__name__}.{name}")
-        module = importlib.reload(module) if module else importlib.import_module(f"{__name__}.{name}")
-        if hasattr(module, "register"):
-            module.register()
+    # The BSDF classes derive from this variant's mi.BSDF: (re)define them now, the
+    # shared base first, then tabulated_microfacet and the Ward baseline.
+    _reload("texel_bsdf")
+    for module in ("bsdf", "ward"):
+        _reload(module).register()
     return name
+
+
+def _reload(module: str):
+    full = f"{__name__}.{module}"
+    return importlib.reload(sys.modules[full]) if full in sys.modules else importlib.import_module(full)
 
 
 variant = set_variant()

@@ -35,6 +35,12 @@ def test_scalar_variants_are_refused():
         mitsuba_plugin.set_variant("scalar_rgb")
 
 
+def test_set_variant_returns_and_records_the_variant():
+    import mitsuba as mi
+    assert mitsuba_plugin.variant == mi.variant() == "llvm_ad_rgb"
+    assert mitsuba_plugin.set_variant("llvm_ad_rgb") == "llvm_ad_rgb"
+
+
 def test_cuda_variant_when_available():
     import mitsuba as mi
     try:
