@@ -2,9 +2,10 @@
 
 Pipeline (method.md §5-6): per chunk of texels, BRDF samples from the images
 (:func:`fitter.samples.extract_samples`) and the partial fit
-(:class:`fitter.partial.PartialNDFFit`); then, if :mod:`fitter.synthesis` exists and
-``--no-synthesis`` is not given, synthesis completes the NDFs and :func:`fitter.partial.refit`
+(:class:`fitter.partial.PartialNDFFit`); then, unless ``--no-synthesis`` is given,
+synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.partial.refit`
 redoes σ, the observed bins, k_s and η with the completed tables (method.md §5.5).
+:func:`fit_capture` is the same pipeline for Python callers (``fit-material roundtrip``).
 
 Resumable: each chunk's result is a checkpoint file in the work folder (``--work``, by
 default ``.<MATERIAL>.work`` beside the output); a rerun with the same capture and
@@ -14,10 +15,10 @@ options skips finished chunks. The work folder is removed after a successful run
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
@@ -25,7 +26,7 @@ import numpy as np
 
 from microfacet.capture import Manifest
 from microfacet.exr import atomic_path
-from microfacet.grid import NDFGrid
+from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import Material
 
 from .cli import lobes_option
@@ -64,13 +65,14 @@ def _prepare_work(work: Path, key: str, restart: bool) -> None:
         meta.write_text(json.dumps({"key": key}) + "\n")
 
 
-def _run_chunks(stage: str, capture, manifest, work, n, chunk, fit_one, strict):
+def _run_chunks(stage: str, capture, manifest, work, n, chunk, fit_one, strict, progress=True):
     """Run ``fit_one(samples, sel)`` over chunks of texels with checkpoints; returns the
     concatenated arrays and the merged exclusion report."""
     from tqdm import tqdm
     parts, exclusions = [], {}
     starts = list(range(0, n, chunk))
-    for a in tqdm(starts, desc=f"{stage} ({len(starts)} chunks of ≤{chunk} texels)", unit="chunk"):
+    for a in tqdm(starts, desc=f"{stage} ({len(starts)} chunks of ≤{chunk} texels)", unit="chunk",
+                  disable=not progress):
         sel = slice(a, min(a + chunk, n))
         ck = work / f"{stage}_{a:09d}.npz"
         if ck.is_file():
@@ -93,13 +95,73 @@ def _run_chunks(stage: str, capture, manifest, work, n, chunk, fit_one, strict):
     return out, exclusions
 
 
-def _load_synthesis():
-    try:
-        return importlib.import_module("fitter.synthesis")
-    except ModuleNotFoundError as e:
-        if e.name == "fitter.synthesis":
-            return None
-        raise
+@dataclass
+class FitResult:
+    """What :func:`fit_capture` returns: the saved ``material``, the ``partial`` one of
+    the first pass (before synthesis, not saved), the merged image ``exclusions`` and
+    ``stats`` (``iterations`` of the first pass; ``synthesis``: its statistics)."""
+
+    material: Material
+    partial: Material
+    exclusions: dict
+    stats: dict
+
+
+def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=None) -> Material:
+    n = w * h
+    return Material(
+        grid=grid, ndf=res["tables"], ndf_index=np.arange(n).reshape(h, w), rotation=0.0,
+        ks=np.maximum(res["ks"], 0.0).reshape(h, w, 3), eta=np.maximum(res["eta"], 1.0).reshape(h, w),
+        albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3), observed=res["observed"].astype(bool),
+        synthesized=synthesized,
+        confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w),
+        provenance=provenance or {})
+
+
+def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int = 30, tol: float = 1e-4,
+                lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
+                synthesis: bool = True, strict: bool = False, restart: bool = False,
+                keep_work: bool = False, progress: bool = True) -> FitResult:
+    """The pipeline of the module docstring on the capture folder ``capture``; writes the
+    material folder ``out`` (checkpoints in ``work``, default ``.OUT.work`` beside it)."""
+    capture, out = Path(capture), Path(out)
+    manifest = Manifest.load(capture)
+    w, h = manifest.sample.texels
+    n = w * h
+    options = {"iterations": iterations, "tol": tol, "lobes": lobes, "eta": eta,
+               "grid": grid.to_json(), "strict": strict}
+    work = Path(work) if work else out.parent / f".{out.name}.work"
+    _prepare_work(work, _work_key(capture, manifest, options), restart)
+    kw = dict(n_iter=iterations, tol=tol, n_lobes=lobes, eta=eta, chunk=chunk)
+
+    def run(stage, fit_one):
+        return _run_chunks(stage, capture, manifest, work, n, chunk, fit_one, strict, progress)
+
+    first, exclusions = run("fit", lambda s, sel: PartialNDFFit(grid, **kw).fit(s))
+    stats = {"iterations": len(first["history"])}
+    partial = _material(grid, first, w, h, provenance={"stage": "partial", "capture": str(capture)})
+    res, synthesized, confidence, stages = first, None, None, ["partial fit"]
+    if synthesis:
+        from .synthesis import synthesize
+
+        result = synthesize(grid, first["tables"], first["observed"], progress=progress)
+        completed = np.asarray(result.tables, np.float32).reshape(n, *grid.shape)
+        synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
+        confidence = result.confidence
+        stats["synthesis"] = result.stats
+        res, _ = run("refit", lambda s, sel: refit(s, completed[sel], grid, **kw))
+        stages += ["synthesis", "refit"]
+    mat = _material(grid, res, w, h, synthesized, confidence, {
+        "source": "fit-material fit", "capture": str(capture), "stages": stages,
+        "options": options, "fallback": None if synthesis else FALLBACK,
+        "iterations": len(res["history"]),
+        "history": [float(x) for x in res["history"]],
+        "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
+        "exclusions": summarize_exclusions(exclusions)})
+    mat.save(out)
+    if not keep_work:
+        shutil.rmtree(work, ignore_errors=True)
+    return FitResult(mat, partial, exclusions, stats)
 
 
 @click.command()
@@ -126,51 +188,11 @@ def _load_synthesis():
 def fit(capture, out, work, chunk, iterations, tol, lobes, eta, grid_shape, no_synthesis,
         strict, restart, keep_work):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
-    manifest = Manifest.load(capture)
-    grid = NDFGrid(*grid_shape)
-    w, h = manifest.sample.texels
-    n = w * h
-    options = {"iterations": iterations, "tol": tol, "lobes": lobes, "eta": eta,
-               "grid": grid.to_json(), "strict": strict}
-    work = work or out.parent / f".{out.name}.work"
-    _prepare_work(work, _work_key(capture, manifest, options), restart)
-    kw = dict(n_iter=iterations, tol=tol, n_lobes=lobes, eta=eta, chunk=chunk)
-
-    res, exclusions = _run_chunks("fit", capture, manifest, work, n, chunk,
-                                  lambda s, sel: PartialNDFFit(grid, **kw).fit(s), strict)
-    for line in summarize_exclusions(exclusions):
+    r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
+                    eta=eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis, strict=strict,
+                    restart=restart, keep_work=keep_work)
+    for line in summarize_exclusions(r.exclusions):
         click.echo(f"warning: {line}", err=True)
-    synthesized = confidence = None
-    synthesis = None if no_synthesis else _load_synthesis()
-    stages = ["partial fit"]
-    if synthesis is not None:
-        result = synthesis.synthesize(grid, res["tables"], res["observed"])
-        completed = np.asarray(result.tables, np.float32).reshape(n, *grid.shape)
-        synthesized = np.asarray(getattr(result, "synthesized", None)).reshape(n, *grid.shape) \
-            if getattr(result, "synthesized", None) is not None else None
-        confidence = getattr(result, "confidence", None)
-        res, _ = _run_chunks("refit", capture, manifest, work, n, chunk,
-                             lambda s, sel: refit(s, completed[sel], grid, **kw), strict)
-        stages += ["synthesis", "refit"]
-    elif not no_synthesis:
-        click.echo("note: fitter.synthesis not available; unobserved bins use the fallback", err=True)
-
-    observed = res["observed"].astype(bool)
-    mat = Material(
-        grid=grid, ndf=res["tables"], ndf_index=np.arange(n).reshape(h, w), rotation=0.0,
-        ks=np.maximum(res["ks"], 0.0).reshape(h, w, 3), eta=np.maximum(res["eta"], 1.0).reshape(h, w),
-        albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3),
-        coverage=observed.reshape(n, -1).mean(1).reshape(h, w), observed=observed,
-        synthesized=synthesized,
-        confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w),
-        provenance={"source": "fit-material fit", "capture": str(capture), "stages": stages,
-                    "options": options, "fallback": None if synthesis else FALLBACK,
-                    "iterations": len(res["history"]),
-                    "history": [float(x) for x in res["history"]],
-                    "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
-                    "exclusions": summarize_exclusions(exclusions)})
-    mat.save(out)
-    if not keep_work:
-        shutil.rmtree(work, ignore_errors=True)
-    click.echo(f"wrote {out}: {w}x{h} texels, mean coverage {mat.coverage.mean():.1%}, "
-               f"{len(res['history'])} iterations, {' + '.join(stages)}")
+    mat = r.material
+    click.echo(f"wrote {out}: {mat.width}x{mat.height} texels, mean coverage {mat.coverage.mean():.1%}, "
+               f"{mat.provenance['iterations']} iterations, {' + '.join(mat.provenance['stages'])}")

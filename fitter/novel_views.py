@@ -146,12 +146,12 @@ def environment_map(width: int = 256, height: int = 128) -> np.ndarray:
     return img.astype(np.float32)
 
 
-def write_scene_assets(folder, texel_repeat: float = 1.0) -> dict[str, Path]:
+def write_scene_assets(folder) -> dict[str, Path]:
     """Write sphere.ply, cloth.ply and envmap.exr into ``folder``; returns their paths."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    paths = {"sphere": write_ply(folder / "sphere.ply", uv_sphere(uv_repeat=texel_repeat)),
-             "cloth": write_ply(folder / "cloth.ply", draped_cloth(uv_repeat=texel_repeat)),
+    paths = {"sphere": write_ply(folder / "sphere.ply", uv_sphere()),
+             "cloth": write_ply(folder / "cloth.ply", draped_cloth()),
              "envmap": folder / "envmap.exr"}
     write_exr(paths["envmap"], {"RGB": environment_map()})
     return paths

@@ -127,7 +127,7 @@ def anisotropy(grid: NDFGrid, tables) -> tuple[np.ndarray, np.ndarray]:
     return angle, np.where(lmax > 0, 1.0 - lmin / np.maximum(lmax, 1e-300), 0.0)
 
 
-def material_anisotropy(material, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def material_anisotropy(material) -> tuple[np.ndarray, np.ndarray]:
     """Per-texel anisotropy direction and strength (H, W) of a material's NDFs."""
     angle, strength = anisotropy(material.grid, material.ndf)
     rot = material.rotation
@@ -287,9 +287,8 @@ def _fmt(v):
     return html.escape(str(v))
 
 
-def html_table(rows: dict[str, dict], columns: list[str], best: str | None = None,
-               higher_is_better: bool = True) -> str:
-    """An HTML table; with ``best``, the best value of that column is in bold."""
+def html_table(rows: dict[str, dict], columns: list[str]) -> str:
+    """An HTML table: one row per entry of ``rows``, one cell per column."""
     head = "".join(f"<th>{html.escape(c)}</th>" for c in [""] + columns)
     body = []
     for name, r in rows.items():

@@ -85,6 +85,7 @@ class GroundTruth:
     folder: Path | None = None        # material folder (tabulated ground truth)
     mitsuba: dict | None = None       # Mitsuba BSDF dictionary (other ground truths)
     _brdf: BRDF | None = field(default=None, repr=False, compare=False)
+    _loaded: object = field(default=None, repr=False, compare=False)    # mi.BSDF of ``mitsuba``
 
     def bsdf_dict(self):
         """What Mitsuba renders: a BSDF dictionary, or a loaded BSDF (from an XML file)."""
@@ -99,10 +100,21 @@ class GroundTruth:
             if self._brdf is None:
                 self._brdf = BRDF(self.material)     # σ tables once, not per call
             return self._brdf(np.asarray(rows)[None], np.asarray(cols)[None], wi, wo)
-        return mitsuba_brdf(self.mitsuba, wi, wo)
+        if self._loaded is None:
+            self._loaded = load_mitsuba_bsdf(self.mitsuba)     # e.g. an RGL file, once
+        return mitsuba_brdf(self._loaded, wi, wo)
 
 
-def mitsuba_brdf(bsdf: dict, wi, wo, chunk: int = 1 << 21) -> np.ndarray:
+def load_mitsuba_bsdf(bsdf):
+    """A Mitsuba BSDF dictionary loaded (in the plugin's JIT variant); a loaded BSDF as it is."""
+    import mitsuba as mi
+
+    import mitsuba_plugin  # noqa: F401  (the JIT variant)
+
+    return mi.load_dict(bsdf) if isinstance(bsdf, dict) else bsdf
+
+
+def mitsuba_brdf(bsdf, wi, wo, chunk: int = 1 << 21) -> np.ndarray:
     """f(i, o) of a spatially uniform Mitsuba BSDF (RGB), evaluated by Mitsuba.
 
     Mitsuba's ``eval`` takes the camera direction as ``si.wi`` and the light direction
@@ -111,9 +123,7 @@ def mitsuba_brdf(bsdf: dict, wi, wo, chunk: int = 1 << 21) -> np.ndarray:
     import drjit as dr
     import mitsuba as mi
 
-    import mitsuba_plugin  # noqa: F401  (the JIT variant)
-
-    obj = mi.load_dict(bsdf) if isinstance(bsdf, dict) else bsdf
+    obj = load_mitsuba_bsdf(bsdf)
     shape = wi.shape[:-1]
     a, b = wi.reshape(-1, 3), np.broadcast_to(wo, wi.shape).reshape(-1, 3)
     out = np.zeros((len(a), 3))
@@ -156,10 +166,9 @@ def load_ground_truth(spec, folder, texels=None) -> GroundTruth:
             raise FormatError(p, f"not valid JSON ({e})") from e
         args = {k: v for k, v in recipe.items() if not k.startswith("_") and k not in ("name", "description")}
         if texels is not None:
-            args["texels"] = tuple(texels)
-        for k in ("texels",):
-            if k in args:
-                args[k] = tuple(args[k])
+            args["texels"] = texels
+        if "texels" in args:
+            args["texels"] = tuple(args["texels"])
         try:
             mat = tabulate_material(**args)
         except (TypeError, ValueError) as e:
@@ -315,70 +324,14 @@ def _prepare_capture_folder(folder: Path, key: str) -> bool:
 
 
 # -- the fit ----------------------------------------------------------------------------------------
-def fit_capture(capture, out, progress: bool = True, lobes: int | str = "auto") -> tuple[Material, Material | None, dict]:
-    """Fit the capture with the project's fitter (method.md §5-6): the completed
-    material (saved to ``out``), the partial one if the fitter reports it, and stats."""
-    import inspect
+def fit_capture(capture, out, progress: bool = True, lobes: int | str = "auto") -> tuple[Material, Material, dict]:
+    """``fit-material fit`` on the capture (:func:`fitter.fit_cli.fit_capture`: partial fit,
+    synthesis, refit; method.md §5-6): the completed material (saved to ``out``), the
+    partial one and the fit's statistics. Chunks of 2048 texels, PartialNDFFit's own."""
+    from .fit_cli import fit_capture as fit
 
-    try:   # a whole-fit Python entry point of fitter.fit_cli, where there is one
-        from .fit_cli import fit_capture as _fit
-    except ImportError:
-        _fit = _compose_fit
-    kw = {"progress": progress, "lobes": lobes}
-    params = inspect.signature(_fit).parameters
-    res = _fit(capture, out, **{k: v for k, v in kw.items() if k in params})
-    if isinstance(res, Material):
-        return res, None, {}
-    if isinstance(res, dict):
-        return res["material"], res.get("partial"), res.get("stats", {})
-    material, partial, stats = res
-    return material, partial, stats
-
-
-def _compose_fit(capture, out, progress: bool = True, lobes: int | str = "auto", chunk: int = 4096):
-    """The stages of ``fit-material fit`` in its order (fitter/fit_cli.py), keeping the
-    partial result for the report: per chunk of texels the partial fit (method.md §5),
-    synthesis over all texels (§6), per chunk the refit with the completed tables
-    (§5 step 5). Samples are read chunk by chunk, so memory stays bounded."""
-    from microfacet.grid import DEFAULT_GRID
-
-    from .partial import PartialNDFFit, refit
-    from .samples import extract_samples
-    from .synthesis import synthesize
-
-    manifest = Manifest.load(capture)
-    w, h = manifest.sample.texels
-    n = w * h
-    g = DEFAULT_GRID
-    chunks = [slice(a, min(a + chunk, n)) for a in range(0, n, chunk)]
-
-    def run(fit_one):
-        res = {k: [] for k in ("tables_", "observed_", "ks_", "eta_", "albedo_")}
-        iters = 0
-        for sel in chunks:
-            f = fit_one(extract_samples(capture, manifest, texels=sel), sel)
-            for k in res:
-                res[k].append(getattr(f, k))
-            iters = max(iters, int(f.n_iter_))
-        return {k: np.concatenate(v) for k, v in res.items()}, iters
-
-    def material(r, observed, synthesized=None, confidence=None, prov=None):
-        return Material(grid=g, ndf=r["tables_"], ndf_index=np.arange(n).reshape(h, w), rotation=0.0,
-                        ks=np.maximum(r["ks_"], 0.0).reshape(h, w, 3),
-                        eta=np.maximum(r["eta_"], 1.0).reshape(h, w),
-                        albedo=np.clip(r["albedo_"], 0, 1).reshape(h, w, 3), observed=observed,
-                        synthesized=synthesized, confidence=confidence, provenance=prov or {})
-
-    first, iters = run(lambda s, sel: PartialNDFFit(g, n_lobes=lobes, progress=progress).fit(s))
-    partial = material(first, first["observed_"], prov={"stage": "partial", "capture": str(capture)})
-    syn = synthesize(g, first["tables_"], first["observed_"], progress=progress)
-    completed = np.asarray(syn.tables, np.float32)
-    second, _ = run(lambda s, sel: refit(s, completed[sel], g, n_lobes=lobes))
-    fitted = material(second, first["observed_"], np.asarray(syn.synthesized, bool),
-                      np.asarray(syn.confidence, np.float32).reshape(h, w),
-                      {"stage": "synthesised", "capture": str(capture), "lobes": lobes})
-    fitted.save(out)
-    return fitted, partial, {"synthesis": syn.stats, "iterations": iters}
+    r = fit(capture, out, chunk=2048, lobes=lobes, progress=progress)
+    return r.material, r.partial, r.stats
 
 
 # -- comparisons -------------------------------------------------------------------------------------
@@ -450,43 +403,36 @@ def texel_masks(material: Material, name: str) -> np.ndarray | None:
     return rot.reshape(material.height, material.width, *material.grid.shape) > 0.5
 
 
-def ndf_errors(gt: Material, fit: Material, partial: Material | None) -> dict:
+def ndf_errors(gt: Material, fit: Material, partial: Material) -> dict:
     """Relative L2 errors of the fitted NDFs against the ground truth, averaged over
     texels: over all bins, over the bins the partial fit observed and over the others
     (filled by synthesis; for the partial material, by its fallback)."""
     g = gt.grid
     ref, est = gt.texel_ndfs(), fit.texel_ndfs()
     out = {"all_bins": float(np.mean(rep.ndf_relative_l2(g, est, ref)))}
-    obs = texel_masks(partial, "observed") if partial is not None else None
-    if obs is None:
-        obs = texel_masks(fit, "observed")
-    if obs is not None:
-        un = ~obs
-        some = un.any(axis=(-2, -1))
-        out["observed_bins"] = float(np.mean(rep.ndf_relative_l2(g, est, ref, obs)))
-        if some.any():
-            out["unobserved_bins"] = float(np.mean(rep.ndf_relative_l2(g, est, ref, un)[some]))
-            if partial is not None:
-                out["unobserved_bins_before_synthesis"] = float(np.mean(
-                    rep.ndf_relative_l2(g, partial.texel_ndfs(), ref, un)[some]))
+    obs = texel_masks(partial, "observed")
+    un = ~obs
+    some = un.any(axis=(-2, -1))
+    out["observed_bins"] = float(np.mean(rep.ndf_relative_l2(g, est, ref, obs)))
+    if some.any():
+        out["unobserved_bins"] = float(np.mean(rep.ndf_relative_l2(g, est, ref, un)[some]))
+        out["unobserved_bins_before_synthesis"] = float(np.mean(
+            rep.ndf_relative_l2(g, partial.texel_ndfs(), ref, un)[some]))
     out["ks_rel_error"] = float(np.mean(np.abs(fit.ks - gt.ks)) / max(float(np.mean(gt.ks)), 1e-12))
     out["albedo_abs_error"] = float(np.mean(np.abs(fit.albedo - gt.albedo)))
     out["eta_abs_error"] = float(np.mean(np.abs(fit.eta - gt.eta)))
     return out
 
 
-def _ndf_rows(gt: GroundTruth, fit: Material, partial: Material | None, ggx: Material | None,
-              texels):
-    un = texel_masks(partial, "observed") if partial is not None else None
+def _ndf_rows(gt: GroundTruth, fit: Material, partial: Material, ggx: Material | None, texels):
+    obs = texel_masks(partial, "observed")
     syn = texel_masks(fit, "synthesized")
     rows = []
     for r, c in texels:
         panels = {}
         if gt.material is not None:
             panels["ground truth"] = (gt.material.texel_ndfs(r, c), None)
-        if partial is not None:
-            panels["partial (hatched: unobserved)"] = (partial.texel_ndfs(r, c),
-                                                       None if un is None else ~un[r, c])
+        panels["partial (hatched: unobserved)"] = (partial.texel_ndfs(r, c), ~obs[r, c])
         panels["synthesised (hatched: filled)"] = (fit.texel_ndfs(r, c),
                                                    None if syn is None else syn[r, c])
         if ggx is not None:
@@ -519,12 +465,8 @@ class _Stages:
         return _T()
 
 
-def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None, fit_fn=None) -> dict:
-    """The whole round trip; returns the summary that is also written to report.json.
-
-    ``fit_fn(capture, out, progress, lobes)`` replaces the fitter (default :func:`fit_capture`);
-    it returns (material, partial material or None, stats) and saves the material.
-    """
+def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> dict:
+    """The whole round trip; returns the summary that is also written to report.json."""
     config = config or RoundTripConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -557,19 +499,18 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None, fit_f
         (out / "heldout").mkdir(exist_ok=True)
         held_m.save(out / "heldout")       # the held-out lights (no images: closed form)
     with stage("fit"):
-        fit, partial, fit_stats = (fit_fn or fit_capture)(capture, out / "fit", progress=config.progress,
-                                                          lobes=config.lobes)
-        if partial is not None:
-            partial.save(out / "partial")
+        fit, partial, fit_stats = fit_capture(capture, out / "fit", progress=config.progress, lobes=config.lobes)
+        partial.save(out / "partial")
     summary["fit"] = fit_stats
     with stage("baselines"):
         baselines = fit_baselines_to_capture(capture, config.baselines, progress=config.progress)
         bdir = out / "baselines"
-        bsdfs_baseline = {}
+        bsdfs_baseline, baseline_materials = {}, {}
         h, w = manifest.sample.texels[1], manifest.sample.texels[0]
         for name, m in baselines.items():
             if isinstance(m, AnisotropicGGX):
-                m.to_material(h, w).save(bdir / name)
+                baseline_materials[name] = m.to_material(h, w)
+                baseline_materials[name].save(bdir / name)
                 bsdfs_baseline[LABELS[name]] = {"type": "tabulated_microfacet", "filename": str((bdir / name).resolve())}
             else:
                 WardMaps.from_baseline(m, h, w).save(bdir / name)
@@ -633,9 +574,8 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None, fit_f
                                             f"bottom: |error| ×4."))
 
     with stage("figures"):
-        h, w = manifest.sample.texels[1], manifest.sample.texels[0]
         texs = chosen_texels(h, w, config.ndf_texels)
-        ggx_mat = baselines["ggx_aniso"].to_material(h, w) if "ggx_aniso" in baselines else None
+        ggx_mat = baseline_materials.get("ggx_aniso")
         p = rep.ndf_figure(fig_dir / "ndf_texels.png", fit.grid, _ndf_rows(gt, fit, partial, ggx_mat, texs),
                            "NDFs of chosen texels (projected hemisphere, log scale)")
         figures["ndf"].append((p, "NDF hemisphere plots (x = sin θ cos φ, y = sin θ sin φ, log colour "
@@ -659,8 +599,7 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None, fit_f
         # η near 1 makes F̂ = F/F(1; η) explode at grazing angles (novel views)
         summary["fit_eta"] = {"percentiles_5_50_95": np.percentile(fit.eta, [5, 50, 95]).tolist(),
                               "fraction_below_1.1": float(np.mean(fit.eta < 1.1))}
-        if partial is not None:
-            summary["partial_coverage_mean"] = float(np.mean(partial.coverage))
+        summary["partial_coverage_mean"] = float(np.mean(partial.coverage))
         table = {"held-out lights": {n: v["psnr"] for n, v in summary["held_out_lights"].items()}}
         for key, mm in summary.get("views", {}).items():
             table[key] = {n: v["psnr"] for n, v in mm.items()}

@@ -80,7 +80,7 @@ def test_synthesis_hook_and_refit(capture, tmp_path, capsys, monkeypatch):
         calls["shape"] = tables.shape
         done = truth.texel_ndfs().reshape(tables.shape)    # a perfect synthesis
         return types.SimpleNamespace(tables=done, synthesized=~observed,
-                                     confidence=np.full(len(tables), 0.9))
+                                     confidence=np.full(len(tables), 0.9), stats={})
     monkeypatch.setitem(sys.modules, "fitter.synthesis", types.SimpleNamespace(synthesize=synthesize))
     out = tmp_path / "mat"
     code, stdout, _ = _run(["fit", str(folder), "-o", str(out)], capsys)
