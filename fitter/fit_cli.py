@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ import click
 import numpy as np
 
 from microfacet.capture import Manifest
-from microfacet.exr import atomic_path
+from microfacet.exr import write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import Material
 
@@ -38,13 +37,6 @@ FALLBACK = ("unobserved bins hold the per-texel fitted sum of sheared anisotropi
             "lobes (fitter.partial, method.md §5 prior), normalised with the observed bins")
 
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "history")
-
-
-def _save_npz(path: Path, **arrays):
-    tmp = atomic_path(path)
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
 
 
 def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
@@ -85,7 +77,7 @@ def _run_chunks(stage: str, capture, manifest, work, n, chunk, fit_one, strict, 
                     "eta": fit.eta_, "albedo": fit.albedo_, "ok": fit.ok_,
                     "history": fit.history_,
                     "exclusions": np.array(json.dumps(samples.exclusions))}
-            _save_npz(ck, **part)
+            write_npz_atomic(ck, **part)
         exclusions = merge_exclusions(exclusions, json.loads(str(part["exclusions"])))
         parts.append(part)
     out = {k: np.concatenate([p[k] for p in parts]) for k in _ARRAYS if k != "history"}

@@ -46,7 +46,6 @@ memory maps there and the run resumes from the last finished chunk.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,6 +54,7 @@ import numpy as np
 import scipy.fft
 from tqdm.auto import tqdm
 
+from microfacet.exr import write_atomic, write_npz_atomic
 from microfacet.grid import NDFGrid
 
 from .synthesis_match import (FEATURE_POWER, SUBSTEPS, ExampleSpectra, TargetSpectra,
@@ -97,8 +97,7 @@ class SynthesisResult:
 
 # -- the fallback --------------------------------------------------------------------------
 def fallback_fill(grid: NDFGrid, tables, observed, *, out=None, chunk: int = 8192):
-    """The unsynthesised completion, shared by synthesis (for what it cannot reach) and
-    the fitter (before synthesis exists). Within each ring, every bin not in ``observed``
+    """The unsynthesised completion of what synthesis cannot reach. Within each ring, every bin not in ``observed``
     is interpolated linearly in φ (periodically) between the nearest observed bins on
     either side. A ring with no observed bin is filled azimuth by azimuth from the rings
     that have one: linearly in θ between the nearest below and above; beyond the last
@@ -113,7 +112,6 @@ def fallback_fill(grid: NDFGrid, tables, observed, *, out=None, chunk: int = 819
     nt, nphi = grid.n_theta, grid.n_phi
     if out is None:
         out = np.empty((n, nt, nphi), np.float32)
-    rings = np.arange(nt)
     j2 = np.arange(2 * nphi)
     for a in range(0, n, chunk):
         d = np.asarray(tables[a:a + chunk], dtype=np.float32)
@@ -482,11 +480,9 @@ def _accelerated(grid, tables, observed, reach, params, stats, n_clusters, seed,
               desc="representatives")
         stats["time_representatives_s"] = time.perf_counter() - t
         if reps_path is not None:
-            tmp = reps_path.with_name(f".{reps_path.name}.tmp-{os.getpid()}.npz")
-            np.savez(tmp, desc=desc, rep_idx=rep_idx, labels=labels, slot=slot,
-                     rep_tables=rep_tables, rep_known=rep_known, rep_conf=rep_conf,
-                     stats=json.dumps(stats))
-            os.replace(tmp, reps_path)
+            write_npz_atomic(reps_path, desc=desc, rep_idx=rep_idx, labels=labels, slot=slot,
+                             rep_tables=rep_tables, rep_known=rep_known, rep_conf=rep_conf,
+                             stats=json.dumps(stats))
             state = {"fingerprint": fp, "reps_done": True, "chunks_done": 0}
             _save_state(state_path, state)
     stats["clusters"] = int(len(rep_idx))
@@ -557,9 +553,7 @@ def _accelerated(grid, tables, observed, reach, params, stats, n_clusters, seed,
 
 
 def _save_state(path, state):
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(state))
-    os.replace(tmp, path)
+    write_atomic(path, lambda f: f.write(json.dumps(state).encode()))
 
 
 # -- the dictionary of canonical NDFs (material.py: D_x(h) = D_index(R_z(−angle) h)) ----------
@@ -586,8 +580,6 @@ def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
     members turned back by their angles. Returns (canonical (K, nt, nφ) float32,
     index (T,) int64, rotation (T,) float32 radians in [0, 2π)).
     """
-    from sklearn.cluster import MiniBatchKMeans
-
     n = len(tables)
     full = np.ones((1,) + grid.shape, bool)
     desc = np.empty((n, 32), np.float32)

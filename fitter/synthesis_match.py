@@ -123,17 +123,16 @@ def correlations_paired(t: TargetSpectra, e: ExampleSpectra, n_phi: int):
 
 def _distance(n, sxx, syy, sxy, min_overlap, count_y, min_gain):
     """d = 1 − S_xy²/(S_xx S_yy) where the overlap and the gain (example bins that are new
-    to the target) are large enough, +inf elsewhere; also the feature scale a."""
+    to the target) are large enough, +inf elsewhere (the feature scale is S_xy / S_yy)."""
     ok = (n >= min_overlap) & (count_y - n >= min_gain) & (sxx > 0) & (syy > 0) & (sxy > 0)
     cos2 = sxy * sxy / np.maximum(sxx * syy, _TINY)
-    d = np.where(ok, np.clip(1.0 - cos2, 0.0, 1.0), np.inf)
-    return d, sxy / np.maximum(syy, _TINY)
+    return np.where(ok, np.clip(1.0 - cos2, 0.0, 1.0), np.inf)
 
 
 def integer_distances(stats, min_overlap, count_y, min_gain):
     """Distances (n_phi, ...) at every cyclic shift from the correlations ``stats``."""
     n, sxx, syy, sxy = stats
-    return _distance(n, sxx, syy, sxy, min_overlap, count_y, min_gain)[0]
+    return _distance(n, sxx, syy, sxy, min_overlap, count_y, min_gain)
 
 
 class Turnable:
@@ -222,12 +221,13 @@ def refine_rotation(g_x, m_x, g_y, m_y, shift, min_overlap, min_gain,
         sxx, caa, cbb = _dot(gxo, g_x), _dot(o * ya, ya), _dot(o * yb, yb)
         cab, cxa, cxb = _dot(o * ya, yb), _dot(gxo, ya), _dot(gxo, yb)
         syy = (1 - f) ** 2 * caa + 2 * f * (1 - f) * cab + f * f * cbb
-        d, a = _distance(n, sxx, syy, (1 - f) * cxa + f * cxb, min_overlap, count_y, min_gain)
+        sxy = (1 - f) * cxa + f * cxb
+        d = _distance(n, sxx, syy, sxy, min_overlap, count_y, min_gain)
         j = np.argmin(d, axis=0)
         dj = d[j, cols]
         better = dj < best_d
         best_d = np.where(better, dj, best_d)
-        best_a = np.where(better, a[j, cols], best_a)
+        best_a = np.where(better, sxy[j, cols] / np.maximum(syy[j, cols], _TINY), best_a)
         best_off = np.where(better, base + f[j, 0], best_off)
     angle = np.mod((shift + best_off) * (2.0 * np.pi / n_phi), 2.0 * np.pi)
     return angle, best_d, best_a

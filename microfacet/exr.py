@@ -49,6 +49,25 @@ def atomic_path(path: Path):
     return Path(tmp)
 
 
+def write_atomic(path, write) -> Path:
+    """``write(f)`` into a temporary binary file beside ``path``, then rename it to
+    ``path``: a crash never leaves ``path`` half-written."""
+    path = Path(path)
+    tmp = atomic_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_npz_atomic(path, **arrays) -> Path:
+    """``np.savez`` of ``arrays`` to ``path``, atomically (:func:`write_atomic`)."""
+    return write_atomic(path, lambda f: np.savez(f, **arrays))
+
+
 def replace_folder(tmp: Path, folder: Path) -> Path:
     """Swap a fully written folder ``tmp`` in for ``folder``: the old one is moved aside
     first and removed only once the new one is in place, so a crash never leaves
