@@ -41,13 +41,11 @@ from microfacet.exr import FormatError, read_channel, read_format_json, replace_
 from microfacet.grid import DEFAULT_GRID, NDFGrid, rotate_z
 from microfacet.material import Material
 
-#: Bounds of the roughness and of the GGX baseline's index of refraction during fitting.
-#: η is kept in the range of real dielectrics: as η → 1, F(1; η) → 0 and the normalised
-#: Fresnel F̂ = F/F(1; η) grows without bound at grazing angles (≈ 4·10⁶ at η = 1.001),
-#: which a fit may exploit on the observed angles and which then explodes at the
-#: grazing angles of a novel view.
+#: Bounds of the roughness and of the GGX baseline's index of refraction during fitting:
+#: η from the floor of ops.ETA_FIT_RANGE (why it is not 1 is said there) to that of
+#: dense dielectrics.
 ALPHA_MIN, ALPHA_MAX = 0.01, 1.5
-ETA_MIN, ETA_MAX = 1.2, 4.0
+ETA_MIN, ETA_MAX = ops.ETA_FIT_RANGE[0], 4.0
 WARD_FORMAT = "ward-parameter-maps"
 
 
