@@ -49,8 +49,13 @@ class Ward(TexelMixtureBSDF):
         self.alpha_u = opaque_float(maps.alpha_u)
         self.alpha_v = opaque_float(maps.alpha_v)
         self.angle = opaque_float(maps.angle)
-        self.spec_weight = opaque_float(specular_weight(maps.ks, maps.albedo))
+        self._update_mixture()
         self._set_texel_grid(w, h)
+
+    def _update_mixture(self) -> None:
+        """Per-texel probability of sampling the specular lobe, from k_s and albedo."""
+        self.spec_weight = opaque_float(specular_weight(self.ks.numpy().reshape(-1, 3),
+                                                        self.albedo.numpy().reshape(-1, 3)))
 
     def _texel_params(self, si, active):
         t = self._texel(si.uv)
@@ -103,6 +108,8 @@ class Ward(TexelMixtureBSDF):
             callback.put(name, getattr(self, name), nd)
 
     def parameters_changed(self, keys=[]):
+        if not keys or "ks" in keys or "albedo" in keys:
+            self._update_mixture()
         for a in (self.albedo, self.ks, self.alpha_u, self.alpha_v, self.angle):
             dr.make_opaque(a)
 

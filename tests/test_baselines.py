@@ -195,3 +195,13 @@ def test_ward_plugin_sampling_is_consistent(tmp_path, rng):
     d = mi.warp.square_to_uniform_hemisphere(mi.Point2f(*u.T.astype(np.float32)))
     integral = float(np.mean(np.array(bsdf.pdf(ctx, si, d))) * 2 * np.pi)
     assert abs(integral - 1.0) < 0.03
+
+
+def test_ward_plugin_updates_its_lobe_mixture_when_colours_change(tmp_path):
+    """mi.traverse: setting ks to zero makes the plugin sample its diffuse lobe only
+    (the mixture weight follows k_s and albedo, as in tabulated_microfacet)."""
+    bsdf = _ward_bsdf(tmp_path, 0.3)
+    params = mi.traverse(bsdf)
+    params["ks"] = mi.Float(np.zeros(6, np.float32))
+    params.update()
+    assert np.allclose(np.array(bsdf.spec_weight), [0.0, 1.0])   # texel 2 has no albedo either
