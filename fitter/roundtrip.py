@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-from microfacet.brdf import BRDF
 from microfacet.capture import CaptureImage, Manifest
 from microfacet.exr import FormatError, write_exr
 from microfacet.material import Material
 from microfacet.radiometry import light_directions, radiance_from_brdf, view_directions
+from microfacet.reference import material_brdf_fn
 
 from . import report as rep
 from .baselines import BASELINES, AnisotropicGGX, WardMaps, fit_baselines_to_capture
@@ -84,7 +84,7 @@ class GroundTruth:
     material: Material | None = None
     folder: Path | None = None        # material folder (tabulated ground truth)
     mitsuba: dict | None = None       # Mitsuba BSDF dictionary (other ground truths)
-    _brdf: BRDF | None = field(default=None, repr=False, compare=False)
+    _brdf: object = field(default=None, repr=False, compare=False)     # brdf_fn of ``material``
     _loaded: object = field(default=None, repr=False, compare=False)    # mi.BSDF of ``mitsuba``
 
     def bsdf_dict(self):
@@ -95,11 +95,10 @@ class GroundTruth:
 
     def brdf(self, rows, cols, wi, wo) -> np.ndarray:
         """f (Q, N, 3) at texels (N,) for wi (Q, N, 3), wo (N, 3), texel frame."""
-        wo = np.broadcast_to(wo, wi.shape)
         if self.material is not None:
             if self._brdf is None:
-                self._brdf = BRDF(self.material)     # σ tables once, not per call
-            return self._brdf(np.asarray(rows)[None], np.asarray(cols)[None], wi, wo)
+                self._brdf = material_brdf_fn(self.material)     # σ tables once, not per call
+            return self._brdf(rows, cols, wi, wo)
         if self._loaded is None:
             self._loaded = load_mitsuba_bsdf(self.mitsuba)     # e.g. an RGL file, once
         return mitsuba_brdf(self._loaded, wi, wo)
@@ -240,39 +239,17 @@ def split_lights(manifest: Manifest, every: int) -> tuple[Manifest, Manifest]:
 
 def closed_form_capture(folder, manifest: Manifest, gt: GroundTruth, noise: float = 0.0,
                         seed: int = 0, chunk_pixels: int = 1 << 21) -> Path:
-    """Write an ideal capture of ``gt`` (no rendering: the exact model of method.md §5.1).
+    """Write an ideal capture of ``gt`` (no rendering: the exact model of method.md §5.1,
+    :func:`microfacet.reference.write_reference_capture`); Mitsuba BSDFs are evaluated
+    with Mitsuba at the same pixel-centre rays."""
+    from microfacet.reference import write_reference_capture
 
-    Tabulated ground truths use :func:`microfacet.reference.write_reference_capture`;
-    Mitsuba BSDFs are evaluated with Mitsuba at the same pixel-centre rays.
-    """
-    from microfacet.reference import plane_hits, write_reference_capture
-
-    folder = Path(folder)
     if gt.material is not None:
         return write_reference_capture(folder, manifest, gt.material, noise=noise, seed=seed)
-    folder.mkdir(parents=True, exist_ok=True)
-    cam = manifest.camera
-    pix, x, rows, cols = plane_hits(manifest)
-    wo = view_directions(cam.position, x)
-    rng = np.random.default_rng(seed)
-    step = max(1, chunk_pixels // max(len(pix), 1))
-    for a in range(0, len(manifest.images), step):
-        ims = manifest.images[a:a + step]
-        wi, d2 = light_directions(np.stack([im.light_position for im in ims]), x)
-        f = gt.brdf(rows, cols, wi, wo)
-        rad = radiance_from_brdf(f, np.stack([im.intensity for im in ims]), wi, d2)
-        for im, r in zip(ims, rad):
-            img = np.zeros((cam.height * cam.width, 3), np.float32)
-            img[pix] = r * im.exposure_s
-            if noise > 0:
-                img *= 1.0 + noise * rng.standard_normal(img.shape, dtype=np.float32)
-            if np.isfinite(cam.saturation):
-                img = np.minimum(img, cam.saturation)
-            write_exr(folder / im.file, {"RGB": img.reshape(cam.height, cam.width, 3)})
-    manifest.provenance = {**manifest.provenance, "source": "fitter.roundtrip.closed_form_capture",
-                           "noise": noise, "seed": seed, "ground_truth": gt.source}
-    manifest.save(folder)
-    return folder
+    return write_reference_capture(folder, manifest, noise=noise, seed=seed, brdf_fn=gt.brdf,
+                                   provenance={"source": "fitter.roundtrip.closed_form_capture",
+                                               "ground_truth": gt.source},
+                                   chunk_pixels=chunk_pixels)
 
 
 def mitsuba_capture(folder, manifest: Manifest, gt: GroundTruth, config: RoundTripConfig) -> Path:
@@ -361,9 +338,7 @@ def baseline_brdf(model):
 
 
 def _methods_brdf(gt: GroundTruth, fit: Material, baselines: dict):
-    fit_brdf = BRDF(fit)
-    fns = {GT: gt.brdf,
-           FIT: lambda r, c, wi, wo: fit_brdf(r[None], c[None], wi, np.broadcast_to(wo, wi.shape))}
+    fns = {GT: gt.brdf, FIT: material_brdf_fn(fit)}
     for name, m in baselines.items():
         fns[LABELS.get(name, name)] = baseline_brdf(m)
     return fns

@@ -23,8 +23,8 @@ from .exr import write_exr
 from .material import Material
 from .radiometry import light_directions, radiance_from_brdf, view_directions
 
-__all__ = ["pixel_rays", "plane_hits", "reference_images", "write_reference_capture",
-           "test_manifest"]
+__all__ = ["pixel_rays", "plane_hits", "image_chunks", "material_brdf_fn", "reference_images",
+           "write_reference_capture", "test_manifest"]
 
 
 def pixel_rays(camera: Camera) -> np.ndarray:
@@ -54,33 +54,49 @@ def plane_hits(manifest: Manifest):
     return pix, x[pix], row[pix].astype(np.int64), col[pix].astype(np.int64)
 
 
-def reference_images(manifest: Manifest, material: Material, folder=None,
-                     chunk_pixels: int = 1 << 20) -> np.ndarray:
-    """Pixel values (Q, Hpx, Wpx, 3) of every image of ``manifest`` for ``material``.
-
-    Pixel value = radiance × exposure_s (capture.py). Work is chunked over images so that
-    about ``chunk_pixels`` BRDF evaluations are live at once. With ``folder``, each image
-    is also written there as an EXR under its manifest name (atomically).
-    """
-    if material.width != manifest.sample.texels[0] or material.height != manifest.sample.texels[1]:
-        raise ValueError(f"material has {material.width}x{material.height} texels, capture "
-                         f"{manifest.sample.texels[0]}x{manifest.sample.texels[1]}")
-    cam = manifest.camera
+def material_brdf_fn(material: Material):
+    """``brdf_fn(rows, cols, wi, wo)`` of a material: f (Q, N, 3) at texels (N,) for wi
+    (Q, N, 3), wo (N, 3) in the texel frame (the form :func:`image_chunks` calls)."""
     brdf = BRDF(material)
+
+    def f(rows, cols, wi, wo):
+        return brdf(np.asarray(rows)[None], np.asarray(cols)[None], wi, np.broadcast_to(wo, wi.shape))
+    return f
+
+
+def image_chunks(manifest: Manifest, brdf_fn, chunk_pixels: int = 1 << 20):
+    """Pixel values (k, Hpx, Wpx, 3) of the images of ``manifest``, ``k`` at a time so that
+    about ``chunk_pixels`` BRDF evaluations are live at once: yields (images, values).
+    Pixel value = radiance × exposure_s (capture.py); ``brdf_fn`` as
+    :func:`material_brdf_fn` returns."""
+    cam = manifest.camera
     pix, x, rows, cols = plane_hits(manifest)
     wo = view_directions(cam.position, x)
-    q_all = len(manifest.images)
-    out = np.zeros((q_all, cam.height * cam.width, 3), np.float32)
     step = max(1, chunk_pixels // max(len(pix), 1))
-    for a in range(0, q_all, step):
+    for a in range(0, len(manifest.images), step):
         ims = manifest.images[a:a + step]
         lights = np.stack([im.light_position for im in ims])
         intensity = np.stack([im.intensity for im in ims])
         expo = np.array([im.exposure_s for im in ims])
         wi, dist2 = light_directions(lights, x)
-        f = brdf(rows[None, :], cols[None, :], wi, np.broadcast_to(wo, wi.shape))
-        out[a:a + step, pix] = radiance_from_brdf(f, intensity, wi, dist2) * expo[:, None, None]
-    out = out.reshape(q_all, cam.height, cam.width, 3)
+        out = np.zeros((len(ims), cam.height * cam.width, 3), np.float32)
+        out[:, pix] = radiance_from_brdf(brdf_fn(rows, cols, wi, wo), intensity, wi, dist2) * expo[:, None, None]
+        yield ims, out.reshape(len(ims), cam.height, cam.width, 3)
+
+
+def _check_texels(manifest: Manifest, material: Material) -> None:
+    if material.width != manifest.sample.texels[0] or material.height != manifest.sample.texels[1]:
+        raise ValueError(f"material has {material.width}x{material.height} texels, capture "
+                         f"{manifest.sample.texels[0]}x{manifest.sample.texels[1]}")
+
+
+def reference_images(manifest: Manifest, material: Material, folder=None,
+                     chunk_pixels: int = 1 << 20) -> np.ndarray:
+    """Pixel values (Q, Hpx, Wpx, 3) of every image of ``manifest`` for ``material``
+    (:func:`image_chunks`). With ``folder``, each image is also written there as an EXR
+    under its manifest name (atomically)."""
+    _check_texels(manifest, material)
+    out = np.concatenate([v for _, v in image_chunks(manifest, material_brdf_fn(material), chunk_pixels)])
     if folder is not None:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
@@ -89,28 +105,34 @@ def reference_images(manifest: Manifest, material: Material, folder=None,
     return out
 
 
-def write_reference_capture(folder, manifest: Manifest, material: Material,
-                            noise: float = 0.0, seed: int = 0) -> Path:
-    """Write an ideal capture folder: reference images plus ``manifest.json``.
+def write_reference_capture(folder, manifest: Manifest, material: Material | None = None,
+                            noise: float = 0.0, seed: int = 0, brdf_fn=None,
+                            provenance: dict | None = None, chunk_pixels: int = 1 << 20) -> Path:
+    """Write an ideal capture folder: reference images plus ``manifest.json``, image by
+    image (memory: one chunk of :func:`image_chunks`).
 
+    The BRDF is ``material``'s, or ``brdf_fn`` (as :func:`material_brdf_fn` returns) for
+    other ground truths; ``provenance`` is then recorded instead of the material's.
     ``noise`` is the relative standard deviation of Gaussian sensor noise, applied per
     pixel and channel as value · (1 + noise · N(0, 1)) (a shot-noise-like model);
     pixels are then clipped at the camera's saturation level, as a sensor would.
     """
+    if material is not None:
+        _check_texels(manifest, material)
+        brdf_fn = material_brdf_fn(material)
+        provenance = {"source": "microfacet.reference", "material": dict(material.provenance)}
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    imgs = reference_images(manifest, material)
     rng = np.random.default_rng(seed)
     sat = manifest.camera.saturation
-    for im, img in zip(manifest.images, imgs):
-        if noise > 0:
-            img = img * (1.0 + noise * rng.standard_normal(img.shape, dtype=np.float32))
-        if np.isfinite(sat):
-            img = np.minimum(img, sat)
-        write_exr(folder / im.file, {"RGB": img})
-    manifest.provenance = {**manifest.provenance, "source": "microfacet.reference",
-                           "noise": noise, "seed": seed,
-                           "material": dict(material.provenance)}
+    for ims, imgs in image_chunks(manifest, brdf_fn, chunk_pixels):
+        for im, img in zip(ims, imgs):
+            if noise > 0:
+                img = img * (1.0 + noise * rng.standard_normal(img.shape, dtype=np.float32))
+            if np.isfinite(sat):
+                img = np.minimum(img, sat)
+            write_exr(folder / im.file, {"RGB": img})
+    manifest.provenance = {**manifest.provenance, **provenance, "noise": noise, "seed": seed}
     manifest.save(folder)
     return folder
 
