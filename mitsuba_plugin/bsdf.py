@@ -125,11 +125,11 @@ class TabulatedMicrofacet(TexelMixtureBSDF):
             spec_weight=dr.gather(mi.Float, self.spec_weight, t, active))
 
     # -- the BSDF interface --------------------------------------------------------------
-    def _eval_and_pdf(self, ctx, si, wo, active):
+    def _eval_and_pdf(self, ctx, si, wo, active, p=None):
         wi = si.wi
         cos_i, cos_o = mi.Frame3f.cos_theta(wi), mi.Frame3f.cos_theta(wo)
         active = active & (cos_i > 0) & (cos_o > 0)
-        p = self._texel_params(si, active)
+        p = self._texel_params(si, active) if p is None else p
         w_spec, has_spec, has_diff = self._lobe_weight(ctx, p)
 
         h = dr.normalize(wi + wo)

@@ -4,7 +4,8 @@ rotation of the shading frame by a per-texel angle, and the mixture of one gloss
 
 Subclasses provide ``_texel_params(si, active)`` (a dict with at least ``cos_rot``,
 ``sin_rot`` and ``spec_weight``), ``_sample_half_vector(p, u, sample2, active)`` and
-``_eval_and_pdf(ctx, si, wo, active)``. Like the subclasses, this module must be
+``_eval_and_pdf(ctx, si, wo, active, p=None)`` (``p``: the texel's parameters, if already
+gathered). Like the subclasses, this module must be
 (re)imported after a variant is selected (:func:`mitsuba_plugin.set_variant`).
 """
 from __future__ import annotations
@@ -103,7 +104,7 @@ class TexelMixtureBSDF(mi.BSDF):
         wo = dr.select(pick_spec, mi.reflect(si.wi, h),
                        mi.warp.square_to_cosine_hemisphere(sample2))
 
-        value, pdf = self._eval_and_pdf(ctx, si, wo, active)
+        value, pdf = self._eval_and_pdf(ctx, si, wo, active, p)   # the same texel: gather once
         active &= pdf > 0
         bs.wo = wo
         bs.pdf = pdf

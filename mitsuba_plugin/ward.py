@@ -75,10 +75,10 @@ class Ward(TexelMixtureBSDF):
         e = ((hl.x / p["au"]) ** 2 + (hl.y / p["av"]) ** 2) / (hz * hz)
         return dr.exp(-e) / (math.pi * p["au"] * p["av"] * hz * hz * hz)
 
-    def _eval_and_pdf(self, ctx, si, wo, active):
+    def _eval_and_pdf(self, ctx, si, wo, active, p=None):
         cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
         active = active & (cos_i > 0) & (cos_o > 0)
-        p = self._texel_params(si, active)
+        p = self._texel_params(si, active) if p is None else p
         w_spec, has_spec, has_diff = self._lobe_weight(ctx, p)
         h = dr.normalize(si.wi + wo)
         d_h = self._half_vector_density(p, h)
