@@ -48,6 +48,14 @@ def _common(f):
     return f
 
 
+def _config(geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, no_render, quiet,
+            **extra) -> RoundTripConfig:
+    """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
+    return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, lobes=lobes,
+                           heldout_every=heldout_every, resolution=resolution, spp=spp,
+                           render=not no_render, progress=not quiet, **extra)
+
+
 def _run(gt, out, config: RoundTripConfig) -> dict:
     t0 = time.perf_counter()
     summary = run_roundtrip(gt, out, config)
@@ -66,28 +74,22 @@ def _run(gt, out, config: RoundTripConfig) -> dict:
 @click.option("--texels", type=(int, int), default=None, metavar="W H",
               help="texel grid (for a Mitsuba BSDF ground truth; default: the rig's)")
 @_common
-def roundtrip(gt, out, texels, geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, no_render, quiet):
+def roundtrip(gt, out, texels, **opts):
     """Capture GT in simulation, fit it, compare with the baselines and write a report.
 
     GT is a material folder, a material recipe (.json, as scenes/default_gt.json), a
     Mitsuba BSDF file such as an RGL measured material (.bsdf, rendered with Mitsuba's
     `measured`) or a Mitsuba XML file holding one <bsdf>.
     """
-    cfg = RoundTripConfig(geometry=geometry, rig=rig, texels=tuple(texels) if texels else None, capture=capture,
-                          noise=noise, lobes=lobes, heldout_every=heldout_every, resolution=resolution, spp=spp,
-                          render=not no_render, progress=not quiet)
-    _run(gt, out, cfg)
+    _run(gt, out, _config(**opts, texels=tuple(texels) if texels else None))
 
 
 @click.command()
 @click.option("-o", "--output", "out", default="out/demo", show_default=True,
               type=click.Path(file_okay=False))
 @_common
-def demo(out, geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, no_render, quiet):
+def demo(out, **opts):
     """The round trip on the embedded default ground truth (a procedural anisotropic
     satin, scenes/default_gt.json), sized for a few minutes on 2 cores."""
-    cfg = RoundTripConfig(geometry=geometry, rig=rig, rig_overrides=DEMO_RIG if rig is None else {},
-                          texels=DEMO_TEXELS, capture=capture,
-                          noise=noise, lobes=lobes, heldout_every=heldout_every, resolution=resolution, spp=spp,
-                          render=not no_render, progress=not quiet)
-    _run(str(DEFAULT_GT), out, cfg)
+    _run(str(DEFAULT_GT), out, _config(**opts, texels=DEMO_TEXELS,
+                                       rig_overrides=DEMO_RIG if opts["rig"] is None else {}))
