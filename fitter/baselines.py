@@ -37,7 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from microfacet import analytic, ops
-from microfacet.exr import FormatError, read_channel, read_format_json, replace_folder, write_exr
+from microfacet.exr import (FormatError, read_channel, read_channels, read_format_json, replace_folder,
+                            write_exr)
 from microfacet.grid import DEFAULT_GRID, NDFGrid, rotate_z
 from microfacet.material import Material
 
@@ -66,9 +67,8 @@ def ward_lobe(wi, wo, alpha_u, alpha_v, angle):
     hl = rotate_z(h, -angle)                    # into the lobe's frame (tangent at ψ)
     ci = np.clip(wi[..., 2], 0.0, 1.0)
     co = np.clip(np.broadcast_to(wo, wi.shape)[..., 2], 0.0, 1.0)
-    d = analytic.ward(hl, alpha_u, alpha_v)     # exp(...) / (π α_u α_v cos³θ_h)
-    g = d * np.maximum(hl[..., 2], 0.0) ** 3 / (4.0 * np.sqrt(np.maximum(ci * co, 1e-12)))
-    return np.where((ci > 0) & (co > 0), g, 0.0)
+    g = ops.ward_specular(ops.NP, hl[..., 0], hl[..., 1], hl[..., 2], ci, co, alpha_u, alpha_v)
+    return np.where((ci > 0) & (co > 0) & (hl[..., 2] > 0), g, 0.0)
 
 
 def ggx_lobe(wi, wo, alpha_u, alpha_v, angle, eta):
@@ -459,8 +459,7 @@ class WardMaps:
             raise FormatError(meta_path, f"bad or missing field ({e})") from e
         maps = cls(read_channel(folder / "albedo.exr", "RGB", (h, w, 3)),
                    read_channel(folder / "ks.exr", "RGB", (h, w, 3)),
-                   read_channel(folder / "alpha.exr", "alpha_u", (h, w)),
-                   read_channel(folder / "alpha.exr", "alpha_v", (h, w)),
+                   *read_channels(folder / "alpha.exr", ("alpha_u", "alpha_v"), (h, w)),
                    read_channel(folder / "rotation.exr", "angle", (h, w)))
         for name in ("albedo", "ks", "alpha_u", "alpha_v", "angle"):
             if not np.all(np.isfinite(getattr(maps, name))):

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import ops
+
 #: Names accepted by :func:`make_ndf` (and ``fit-material tabulate --ndf``).
 NDF_KINDS = ("ggx", "beckmann", "ward", "satin2", "velvet")
 
@@ -43,8 +45,7 @@ def ward(h, alpha_u, alpha_v):
 
     It differs from Beckmann by one factor of cos θ_h; isotropic when α_u = α_v.
     """
-    sx, sy, cz = _slopes(h)
-    d = np.exp(-(sx / alpha_u) ** 2 - (sy / alpha_v) ** 2) / (np.pi * alpha_u * alpha_v * cz**3)
+    d = ops.ward_half_vector_density(ops.NP, h[..., 0], h[..., 1], h[..., 2], alpha_u, alpha_v)
     return np.where(h[..., 2] > 0, d, 0.0)
 
 

@@ -63,6 +63,11 @@ def write_atomic(path, write) -> Path:
     return path
 
 
+def write_text_atomic(path, text: str) -> Path:
+    """``text`` (UTF-8) to ``path``, atomically (:func:`write_atomic`)."""
+    return write_atomic(path, lambda f: f.write(text.encode("utf-8")))
+
+
 def write_npz_atomic(path, **arrays) -> Path:
     """``np.savez`` of ``arrays`` to ``path``, atomically (:func:`write_atomic`)."""
     return write_atomic(path, lambda f: np.savez(f, **arrays))
@@ -122,12 +127,20 @@ def read_exr(path) -> tuple[dict[str, np.ndarray], dict]:
     return channels, header
 
 
+def read_channels(path, names, shape: tuple | None = None) -> tuple[np.ndarray, ...]:
+    """Named channels (or "RGB") of one file, each checked for presence and shape."""
+    channels, _ = read_exr(path)
+    out = []
+    for name in names:
+        if name not in channels:
+            raise FormatError(path, f"has no channel {name!r} (found {', '.join(sorted(channels))})")
+        a = channels[name]
+        if shape is not None and tuple(a.shape) != tuple(shape):
+            raise FormatError(path, f"channel {name!r} has shape {a.shape}, expected {tuple(shape)}")
+        out.append(a)
+    return tuple(out)
+
+
 def read_channel(path, name: str, shape: tuple | None = None) -> np.ndarray:
     """One named channel (or "RGB"), checked for presence and shape."""
-    channels, _ = read_exr(path)
-    if name not in channels:
-        raise FormatError(path, f"has no channel {name!r} (found {', '.join(sorted(channels))})")
-    a = channels[name]
-    if shape is not None and tuple(a.shape) != tuple(shape):
-        raise FormatError(path, f"channel {name!r} has shape {a.shape}, expected {tuple(shape)}")
-    return a
+    return read_channels(path, [name], shape)[0]

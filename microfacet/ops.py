@@ -36,6 +36,7 @@ class NumpyOps:
     power = staticmethod(np.power)
     select = staticmethod(np.where)
     abs = staticmethod(np.abs)
+    exp = staticmethod(np.exp)
 
     @staticmethod
     def to_int(x):
@@ -132,3 +133,25 @@ def specular_brdf(ks, fresnel_hat, ndf, sigma_i, sigma_o):
 
 def diffuse_brdf(albedo):
     return albedo * INV_PI
+
+
+# -- Ward's (1992) anisotropic lobe (the baseline, method.md §7) ---------------------------
+def _ward_gaussian(xp, hx, hy, hz, alpha_u, alpha_v):
+    """exp(−tan²θ_h (cos²φ_h/α_u² + sin²φ_h/α_v²)) / (π α_u α_v); h in the lobe's frame."""
+    hz = xp.maximum(hz, 1e-9)
+    e = ((hx / alpha_u) ** 2 + (hy / alpha_v) ** 2) / (hz * hz)
+    return xp.exp(-e) * (INV_PI / (alpha_u * alpha_v))
+
+
+def ward_half_vector_density(xp, hx, hy, hz, alpha_u, alpha_v):
+    """Ward's density of half vectors, the Gaussian / cos³θ_h (Ward 1992, eq. 5a; Walter
+    2005): a pdf over solid angle. It is also the NDF Ward's lobe implies (up to
+    normalisation; it differs from Beckmann by one factor of cos θ_h)."""
+    c = xp.maximum(hz, 1e-9)
+    return _ward_gaussian(xp, hx, hy, hz, alpha_u, alpha_v) / (c * c * c)
+
+
+def ward_specular(xp, hx, hy, hz, cos_i, cos_o, alpha_u, alpha_v):
+    """Ward's specular lobe without ρ_s: the Gaussian / (4 √(cos θ_i cos θ_o)) (Ward 1992,
+    eq. 5a)."""
+    return _ward_gaussian(xp, hx, hy, hz, alpha_u, alpha_v) / (4.0 * xp.sqrt(xp.maximum(cos_i * cos_o, 1e-12)))

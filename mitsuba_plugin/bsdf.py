@@ -41,6 +41,7 @@ class DrJitOps:
     power = staticmethod(dr.power)
     select = staticmethod(dr.select)
     abs = staticmethod(dr.abs)
+    exp = staticmethod(dr.exp)
     clip = staticmethod(dr.clip)
 
     @staticmethod

@@ -6,8 +6,8 @@
 φ_h is measured from the shading tangent turned by the texel's angle ψ. The parameters
 come from a Ward parameter folder (:class:`fitter.baselines.WardMaps`, property
 ``filename``), looked up at the nearest texel of uv exactly like ``tabulated_microfacet``.
-The lobe is the Dr.Jit twin of :func:`fitter.baselines.ward_lobe` (the tests compare
-them). Sampling mixes cosine-weighted diffuse with Ward's half-vector sampling
+The lobe and the half-vector density are :mod:`microfacet.ops`' (``ward_specular``,
+``ward_half_vector_density``), which :func:`fitter.baselines.ward_lobe` uses too. Sampling mixes cosine-weighted diffuse with Ward's half-vector sampling
 (Walter 2005, "Notes on the Ward BRDF"), whose density in h is
 exp(−tan²θ_h (…)) / (π α_u α_v cos³θ_h).
 
@@ -21,6 +21,9 @@ from pathlib import Path
 import drjit as dr
 import mitsuba as mi
 
+from microfacet import ops
+
+from .bsdf import DR
 from .texel_bsdf import TexelMixtureBSDF, opaque_float, specular_weight
 
 PLUGIN_NAME = "ward"
@@ -69,11 +72,9 @@ class Ward(TexelMixtureBSDF):
 
     @staticmethod
     def _half_vector_density(p, h):
-        """exp(−tan²θ_h (cos²φ/α_u² + sin²φ/α_v²)) / (π α_u α_v cos³θ_h), φ in the lobe frame."""
+        """Ward's half-vector pdf (microfacet.ops.ward_half_vector_density), lobe frame."""
         hl = TexelMixtureBSDF._to_canonical(p, h)
-        hz = dr.maximum(hl.z, 1e-6)
-        e = ((hl.x / p["au"]) ** 2 + (hl.y / p["av"]) ** 2) / (hz * hz)
-        return dr.exp(-e) / (math.pi * p["au"] * p["av"] * hz * hz * hz)
+        return ops.ward_half_vector_density(DR, hl.x, hl.y, hl.z, p["au"], p["av"])
 
     def _eval_and_pdf(self, ctx, si, wo, active, p=None):
         cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
@@ -84,10 +85,10 @@ class Ward(TexelMixtureBSDF):
         d_h = self._half_vector_density(p, h)
         value = mi.Color3f(0.0)
         if has_spec:
-            hz = dr.maximum(h.z, 1e-6)
-            value += p["ks"] * (d_h * hz * hz * hz / (4.0 * dr.sqrt(dr.maximum(cos_i * cos_o, 1e-12))))
+            hl = TexelMixtureBSDF._to_canonical(p, h)
+            value += p["ks"] * ops.ward_specular(DR, hl.x, hl.y, hl.z, cos_i, cos_o, p["au"], p["av"])
         if has_diff:
-            value += p["albedo"] * (1.0 / math.pi)
+            value += ops.diffuse_brdf(p["albedo"])
         value *= cos_o
         pdf = self._mixture_pdf(w_spec, d_h, wo, h)
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
