@@ -837,7 +837,6 @@ class PartialNDFFit:
         (or, in :func:`refit`, the completed table) outside; then k_s = ∫ P (h·n) dω and
         D = P / k_s (method.md §5.6)."""
         g = self.grid
-        n = e.shape[1]
         prior_s = lobe.evaluate(c.feats_q, c.cos4)
         prior_b = lobe.evaluate_shared(*slope_features(g.centre_directions.reshape(-1, 3)))
         use = c.valid & (prior_s > 0)

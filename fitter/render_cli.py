@@ -2,13 +2,12 @@
 ``tabulated_microfacet`` (or the ``ward`` baseline BSDF), writing EXR and PNG."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import click
 import numpy as np
 
-from microfacet.exr import FormatError, atomic_path, write_exr
+from microfacet.exr import FormatError, write_atomic, write_exr
 
 
 def _defines(ctx, param, values):
@@ -38,10 +37,7 @@ def write_png(path, img: np.ndarray) -> Path:
     import matplotlib.image as mpimg
 
     path = Path(path)
-    tmp = atomic_path(path)
-    mpimg.imsave(tmp, to_srgb8(img), format="png")
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, lambda f: mpimg.imsave(f, to_srgb8(img), format="png"))
 
 
 def render_scene(scene_file, spp: int | None = None, variant: str | None = None,

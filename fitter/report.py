@@ -17,13 +17,12 @@ from __future__ import annotations
 
 import html
 import json
-import os
 from pathlib import Path
 from string import Template
 
 import numpy as np
 
-from microfacet.exr import atomic_path
+from microfacet.exr import write_atomic, write_text_atomic
 from microfacet.grid import NDFGrid
 
 TEMPLATE = Path(__file__).with_name("report_template.html")
@@ -155,12 +154,9 @@ def _plt():
 
 
 def _save(fig, path) -> Path:
-    path = Path(path)
-    tmp = atomic_path(path.with_suffix(".png"))
-    fig.savefig(tmp, dpi=fig.dpi, format="png", bbox_inches="tight")
-    os.replace(tmp, path)
+    write_atomic(path, lambda f: fig.savefig(f, dpi=fig.dpi, format="png", bbox_inches="tight"))
     _plt().close(fig)
-    return path
+    return Path(path)
 
 
 def comparison_figure(path, images: dict[str, np.ndarray], reference: str, title: str,
@@ -318,11 +314,7 @@ def _json_safe(x):
 
 
 def write_json(path, data: dict) -> Path:
-    path = Path(path)
-    tmp = atomic_path(path)
-    tmp.write_text(json.dumps(_json_safe(data), indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, json.dumps(_json_safe(data), indent=2) + "\n")
 
 
 def write_html(folder, title: str, sections: list[tuple[str, str, list[tuple[str, str]]]]) -> Path:
@@ -335,8 +327,4 @@ def write_html(folder, title: str, sections: list[tuple[str, str, list[tuple[str
                        for p, c in figures)
         parts.append(f"<section><h2>{html.escape(heading)}</h2>{text}{figs}</section>")
     page = Template(TEMPLATE.read_text()).substitute(title=html.escape(title), body="\n".join(parts))
-    path = folder / "index.html"
-    tmp = atomic_path(path)
-    tmp.write_text(page)
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(folder / "index.html", page)

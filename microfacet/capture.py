@@ -22,13 +22,12 @@ y = (−½ + (row + ½)/H)·size_y, matching uv = ((col + ½)/W, (row + ½)/H) o
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .exr import FormatError, atomic_path, read_channel, read_format_json
+from .exr import FormatError, read_channel, read_format_json, write_text_atomic
 
 FORMAT_NAME = "microfacet-capture"
 FORMAT_VERSION = 1
@@ -151,11 +150,7 @@ class Manifest:
 
     def save(self, folder) -> Path:
         """Write ``manifest.json`` atomically."""
-        path = Path(folder) / "manifest.json"
-        tmp = atomic_path(path)
-        tmp.write_text(json.dumps(self.to_json(), indent=1) + "\n")
-        os.replace(tmp, path)
-        return path
+        return write_text_atomic(Path(folder) / "manifest.json", json.dumps(self.to_json(), indent=1) + "\n")
 
     @classmethod
     def load(cls, folder) -> "Manifest":

@@ -66,9 +66,8 @@ class LedDevice(LineDevice):
 
     def soft_reset(self) -> None:
         """0x18: all LEDs off, input dropped, banner."""
-        self.cancel_output_after(self.now())
+        self.power_off()
         self._rx.clear()
-        self._all_off()
         self.busy_until = self.now()
         self.emit("")
         self.emit(BANNER)
