@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fitter.roundtrip import (DEFAULT_GT, FIT, RGL_DIR, RoundTripConfig,  # noqa: E402
-                              format_table, run_roundtrip)
+                              format_table, noise_floor_line, run_roundtrip)
 from fitter.roundtrip_cli import DEMO_RIG, DEMO_TEXELS  # noqa: E402
 
 
@@ -27,7 +27,8 @@ def main(argv=None) -> int:
     ap.add_argument("--texels", type=int, nargs=2, default=DEMO_TEXELS,
                     help="texel grid (the default ground truth is re-tabulated at this size)")
     ap.add_argument("--resolution", type=int, default=128)
-    ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--spp", type=int, default=RoundTripConfig.spp)
+    ap.add_argument("--reference-spp", type=int, default=RoundTripConfig.reference_spp)
     ap.add_argument("--only", nargs="*", default=None, help="names to run (default, or RGL file stems)")
     args = ap.parse_args(argv)
 
@@ -42,14 +43,17 @@ def main(argv=None) -> int:
     rows, results = {}, {}
     for name, gt in cases:
         cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=tuple(args.texels),
-                              resolution=args.resolution, spp=args.spp, progress=False)
+                              resolution=args.resolution, spp=args.spp,
+                              reference_spp=args.reference_spp, progress=False)
         t0 = time.perf_counter()
         s = run_roundtrip(gt, Path(args.out) / name, cfg)
         wall = time.perf_counter() - t0
         results[name] = {"psnr_table": s["psnr_table"], "wall_s": wall,
+                         "views_noise_floor": {k: v["psnr"] for k, v in s.get("views_noise_floor", {}).items()},
                          "ndf_errors": s.get("ndf_errors"), "timings_s": s["timings_s"]}
         print(f"\n== {name} ({gt}), {wall:.0f} s")
         print(format_table(s["psnr_table"]))
+        print(noise_floor_line(s))
         t = s["psnr_table"]
         beats = {k: all(t[FIT][k] > t[m][k] for m in t if m != FIT) for k in t[FIT]}
         print("tabulated beats every baseline: " + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in beats.items()))

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microfacet.exr import atomic_path, write_exr
+from microfacet.exr import write_atomic, write_exr, write_text_atomic
 
 #: The views of the report: (shape, lighting).
 VIEWS = (("sphere", "envmap"), ("sphere", "point"), ("cloth", "envmap"), ("cloth", "point"))
@@ -25,16 +25,15 @@ VIEWS = (("sphere", "envmap"), ("sphere", "point"), ("cloth", "envmap"), ("cloth
 #: One camera per shape, framing it whole.
 CAMERAS = {"sphere": dict(origin=(0.0, 1.3, 3.6), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov=36.0),
            "cloth": dict(origin=(0.0, 2.9, 4.2), target=(0.0, -0.05, 0.0), up=(0.0, 1.0, 0.0), fov=40.0)}
-#: The point light alone, no ambient term: with emitter sampling its images are then exact
-#: up to the pixel filter, so the point-light views compare BSDFs without Monte Carlo noise.
+#: The point light alone, no ambient term: its images are then exact up to the pixel
+#: filter, so the point-light views compare BSDFs without Monte Carlo noise.
 POINT_LIGHT = dict(position=(2.2, 3.0, 2.6), intensity=14.0)
-#: Direct illumination by emitter sampling only. Every BSDF is then evaluated at the same
-#: light directions (same seed, same sample stream), so an error image shows how the
-#: BSDFs differ, not how their sampling routines differ: with path tracing and MIS the
-#: same-seed noise of two BSDFs is correlated in a way that favours a BSDF whose sampling
-#: resembles the reference's (at 64 spp the seed-to-seed PSNR is 22-25 dB, below the
-#: differences being measured). Sampling is verified by the chi-square tests instead.
-INTEGRATOR = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0}
+#: Direct illumination with multiple importance sampling of the emitter and the BSDF
+#: (Mitsuba's defaults). Sampling the emitter alone leaves a glossy BSDF under the
+#: environment map so noisy that two 64-spp renders of the same material differ by
+#: 28 dB, which swamps the differences between models. The reference is rendered with
+#: more samples and its own seed (roundtrip), so no method's noise is correlated with it.
+INTEGRATOR = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 1}
 
 
 # -- procedural geometry -----------------------------------------------------------------
@@ -104,13 +103,7 @@ def write_ply(path, mesh: TriangleMesh) -> Path:
     faces = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
     faces["n"] = 3
     faces["idx"] = mesh.faces
-    tmp = atomic_path(path)
-    with open(tmp, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(verts.tobytes())
-        f.write(faces.tobytes())
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, lambda f: f.write(header.encode("ascii") + verts.tobytes() + faces.tobytes()))
 
 
 # -- the procedural environment map ---------------------------------------------------------
@@ -235,10 +228,7 @@ def scene_xml(path, shape_file, lighting: str, bsdf: dict, envmap_file=None,
         '  </sensor>\n'
         f'  <shape type="ply">\n    <string name="filename" value="{rel(shape_file)}"/>\n'
         + _xml_bsdf(bsdf, "    ") + '  </shape>\n' + light + '</scene>\n')
-    tmp = atomic_path(path)
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, text)
 
 
 def object_mask(shape_file, resolution: int = 128) -> np.ndarray:

@@ -63,7 +63,8 @@ class RoundTripConfig:
     baselines: tuple[str, ...] = tuple(BASELINES)
     views: tuple = None                    # default: novel_views.VIEWS
     resolution: int = 128
-    spp: int = 64
+    spp: int = 256                         # samples per pixel of each method's views
+    reference_spp: int = 1024              # of the ground truth's views (own seed)
     render: bool = True
     ndf_texels: int = 3
     progress: bool = True
@@ -527,14 +528,15 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
                     if isinstance(b, dict):
                         scene_xml(out / "scenes" / f"{shape}_{light}_{_slug(n)}.xml", assets[shape], light, b,
                                   assets["envmap"], config.resolution, config.spp)
-            renders = _render(bsdfs, assets, views, config)
+            renders, floor = _render(bsdfs, assets, views, config)
             masks = {s: object_mask(assets[s], config.resolution) for s in {v[0] for v in views}}
-            summary["views"] = {}
+            summary["views"], summary["views_noise_floor"] = {}, {}
             for (shape, light), imgs in renders.items():
                 key = f"{shape} / {light}"
                 ref = imgs[GT]
                 metrics = {n: rep.image_metrics(ref, v, masks[shape]) for n, v in imgs.items() if n != GT}
                 summary["views"][key] = metrics
+                summary["views_noise_floor"][key] = rep.image_metrics(ref, floor[(shape, light)], masks[shape])
                 rdir = out / "renders"
                 rdir.mkdir(exist_ok=True)
                 for n, v in imgs.items():
@@ -544,7 +546,8 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
                                           metrics)
                 figures["views"].append((p, f"Novel view: the material on a {shape} under "
                                             f"{'the procedural environment map' if light == 'envmap' else 'a point light'}, "
-                                            f"rendered in Mitsuba ({config.resolution}², {config.spp} spp); "
+                                            f"rendered in Mitsuba ({config.resolution}², {config.spp} spp, the ground "
+                                            f"truth {config.reference_spp} spp); "
                                             f"top: ground truth, fit and baselines with PSNR (on the object's pixels); "
                                             f"bottom: |error| ×4."))
 
@@ -588,17 +591,29 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
 
 
 def _render(bsdfs, assets, views, config):
+    """Every view of every BSDF at ``config.spp``; the ground truth (``bsdfs[GT]``) at
+    ``config.reference_spp`` with its own seed, so that its noise is small and correlated
+    with no method's. Returns the renders and, per view, the ground truth at the methods'
+    spp and seed: its PSNR against the reference is the noise floor of the comparison."""
     from .novel_views import render_views
 
+    methods = {n: b for n, b in bsdfs.items() if n != GT}
     bar = None
     if config.progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(views) * len(bsdfs), desc="rendering", unit="img", leave=False)
+        work = len(views) * (len(methods) + 1 + config.reference_spp / config.spp)
+        bar = tqdm(total=round(work), desc="rendering", unit="img", leave=False)
     try:
-        return render_views(bsdfs, assets, views, config.resolution, config.spp, config.seed, bar)
+        args = (assets, views, config.resolution)
+        reference = render_views({GT: bsdfs[GT]}, *args, config.reference_spp, config.seed + 1)
+        if bar is not None:
+            bar.update(round(len(views) * config.reference_spp / config.spp))
+        at_spp = render_views({GT: bsdfs[GT], **methods}, *args, config.spp, config.seed, bar)
     finally:
         if bar is not None:
             bar.close()
+    floor = {v: at_spp[v].pop(GT) for v in views}
+    return {v: {GT: reference[v][GT], **at_spp[v]} for v in views}, floor
 
 
 def _showcase_lights(ref, k):
@@ -626,6 +641,16 @@ def psnr_table(summary: dict) -> dict:
         if views:
             row["views mean"] = float(np.mean(views))
     return out
+
+
+def noise_floor_line(summary: dict) -> str:
+    """The views' noise floor (see :func:`_render`) as one line of text; empty without views."""
+    floor = summary.get("views_noise_floor")
+    if not floor:
+        return ""
+    c = summary["config"]
+    return (f"noise floor of the views (ground truth at {c['spp']} spp against its {c['reference_spp']}-spp "
+            f"reference): " + ", ".join(f"{k} {v['psnr']:.1f}" for k, v in floor.items()))
 
 
 def format_table(table: dict) -> str:
@@ -661,8 +686,13 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
                      figures["lights"]))
     if "views" in summary:
         rows = {f"{k}: {n}": v for k, mm in summary["views"].items() for n, v in mm.items()}
-        sections.append(("Novel views (Mitsuba)", rep.html_table(rows, ["psnr", "rel_rmse", "ssim"]),
-                         figures["views"]))
+        rows.update({f"{k}: noise floor": v for k, v in summary["views_noise_floor"].items()})
+        spp = summary["config"]
+        sections.append(("Novel views (Mitsuba)", rep.html_table(rows, ["psnr", "rel_rmse", "ssim"])
+                         + f"<p>Noise floor: the ground truth rendered like the methods ({spp['spp']} spp, "
+                           f"their seed) against the reference ({spp['reference_spp']} spp, its own seed). "
+                           f"Differences between methods well above it are differences of the BSDFs, "
+                           f"not of Monte Carlo noise.</p>", figures["views"]))
     nd = ""
     if "ndf_errors" in summary:
         nd = rep.html_table({"fit vs ground truth": summary["ndf_errors"]}, list(summary["ndf_errors"]))

@@ -14,7 +14,7 @@ from pathlib import Path
 import click
 
 from .cli import lobes_option
-from .roundtrip import DEFAULT_GT, RoundTripConfig, format_table, run_roundtrip
+from .roundtrip import DEFAULT_GT, RoundTripConfig, format_table, noise_floor_line, run_roundtrip
 
 #: The demo's rig: the default rig with a coarser gantry step and a smaller camera, and
 #: the demo's texel grid, so capture + fit + renders take a few minutes on 2 cores.
@@ -39,7 +39,10 @@ def _common(f):
                      help="hold out every k-th light from the fit"),
         click.option("--resolution", type=click.IntRange(min=8), default=128, show_default=True,
                      help="novel-view image size (pixels)"),
-        click.option("--spp", type=click.IntRange(min=1), default=64, show_default=True),
+        click.option("--spp", type=click.IntRange(min=1), default=256, show_default=True,
+                     help="samples per pixel of each method's novel views"),
+        click.option("--reference-spp", type=click.IntRange(min=1), default=1024, show_default=True,
+                     help="samples per pixel of the ground truth's novel views (the reference)"),
         click.option("--no-render", is_flag=True, help="skip the Mitsuba novel views"),
         click.option("--quiet", is_flag=True, help="no progress output"),
     ]
@@ -48,11 +51,12 @@ def _common(f):
     return f
 
 
-def _config(geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, no_render, quiet,
-            **extra) -> RoundTripConfig:
+def _config(geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, reference_spp, no_render,
+            quiet, **extra) -> RoundTripConfig:
     """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
     return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, lobes=lobes,
                            heldout_every=heldout_every, resolution=resolution, spp=spp,
+                           reference_spp=reference_spp,
                            render=not no_render, progress=not quiet, **extra)
 
 
@@ -62,6 +66,8 @@ def _run(gt, out, config: RoundTripConfig) -> dict:
     click.echo("")
     click.echo(f"PSNR (dB) against the ground truth ({summary['ground_truth_name']}):")
     click.echo(format_table(summary["psnr_table"]))
+    if noise_floor_line(summary):
+        click.echo(noise_floor_line(summary))
     click.echo("")
     click.echo(f"report: {Path(out) / 'index.html'}  ({time.perf_counter() - t0:.0f} s)")
     return summary

@@ -96,7 +96,8 @@ def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
     gt.write_text(json.dumps(recipe))
     res = CliRunner().invoke(cli, ["roundtrip", str(gt), "-o", str(out), "--texels", "8", "8",
                                    "--geometry", "reference", "--capture", "closed-form",
-                                   "--resolution", "32", "--spp", "4", "--quiet"], catch_exceptions=False)
+                                   "--resolution", "32", "--spp", "4", "--reference-spp", "8", "--quiet"],
+                             catch_exceptions=False)
     assert res.exit_code == 0, res.output
     assert "PSNR (dB)" in res.output and "tabulated" in res.output
     rep = json.loads((out / "report.json").read_text())
@@ -105,6 +106,7 @@ def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
     for name in ("Ward iso", "Ward aniso", "GGX aniso"):
         assert held[FIT]["psnr"] > held[name]["psnr"] + 3.0, name
     assert set(rep["views"]) == {"sphere / envmap", "sphere / point", "cloth / envmap", "cloth / point"}
+    assert set(rep["views_noise_floor"]) == set(rep["views"]) and "noise floor of the views" in res.output
     html = (out / "index.html").read_text()
     for png in ["figures/ndf_texels.png", "figures/maps.png", "figures/psnr.png",
                 "figures/view_sphere_envmap.png"]:
@@ -139,6 +141,24 @@ def test_roundtrip_through_the_rig(tmp_path):
     assert rep["lights"] == {"fit": 288, "held_out": 72}
     for name in ("Ward iso", "Ward aniso", "GGX aniso"):
         assert held[FIT]["psnr"] > held[name]["psnr"] + 3.0, name
+
+
+def test_novel_views_resolve_glossy_materials_under_the_environment_map(tmp_path):
+    """The views' noise floor: a glossy material (GGX α = 0.1) under the environment map,
+    rendered as the methods are (64 spp) against a reference with its own seed (512 spp),
+    stays above 30 dB, well above the differences the report ranks. Sampling the
+    emitter alone (the former setting) gives 18 dB here, so noise decided the ranking."""
+    from fitter import report as rep
+    from fitter.novel_views import object_mask, render_views
+
+    mat = tabulate_material("ggx", 0.1, 0.1, ks=0.6, albedo=(0.02, 0.02, 0.02), texels=(2, 2))
+    mat.save(tmp_path / "mat")
+    assets = write_scene_assets(tmp_path / "scene")
+    bsdf = {"m": {"type": "tabulated_microfacet", "filename": str(tmp_path / "mat")}}
+    view = [("sphere", "envmap")]
+    ref = render_views(bsdf, assets, view, 48, 512, seed=1)[view[0]]["m"]
+    test = render_views(bsdf, assets, view, 48, 64, seed=0)[view[0]]["m"]
+    assert rep.image_metrics(ref, test, object_mask(assets["sphere"], 48))["psnr"] > 30.0
 
 
 def test_render_command(tmp_path, capsys):
