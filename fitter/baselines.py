@@ -273,19 +273,26 @@ class AnalyticBaseline:
         out.cols_ = np.concatenate([p.cols_ for p in parts])
         return out
 
-    def specular(self, wi, wo) -> np.ndarray:
-        """The fitted lobe g (Q, N) without k_s."""
-        return self._lobe(np.asarray(wi, np.float64), np.asarray(wo, np.float64), self.params_)
+    def specular(self, wi, wo, texels=None) -> np.ndarray:
+        """The fitted lobe g (Q, N) without k_s (of the fitted texels ``texels``, indices
+        into them; default all)."""
+        p = self._params(texels)
+        return self._lobe(np.asarray(wi, np.float64), np.asarray(wo, np.float64), p)
 
-    def predict(self, wi, wo) -> np.ndarray:
-        """ρ (Q, N, 3) of the fitted texels for directions ``wi`` (Q, N, 3), ``wo``
-        (N, 3) or (Q, N, 3) in the texel frame; zero below the horizon."""
+    def predict(self, wi, wo, texels=None) -> np.ndarray:
+        """ρ (Q, N, 3) of the fitted texels (``texels``: N indices into them; default
+        all) for directions ``wi`` (Q, N, 3), ``wo`` (N, 3) or (Q, N, 3) in the texel
+        frame; zero below the horizon."""
         wi = np.asarray(wi, np.float64)
         wo = np.broadcast_to(np.asarray(wo, np.float64), wi.shape)
-        g = self.specular(wi, wo)
+        p = self._params(texels)
+        g = self._lobe(wi, wo, p)
         up = (wi[..., 2] > 0) & (wo[..., 2] > 0)
-        f = self.params_["albedo"][None] / np.pi + self.params_["ks"][None] * g[..., None]
+        f = p["albedo"][None] / np.pi + p["ks"][None] * g[..., None]
         return np.where(up[..., None], f, 0.0)
+
+    def _params(self, texels):
+        return self.params_ if texels is None else {k: v[texels] for k, v in self.params_.items()}
 
     def maps(self, height: int, width: int) -> dict[str, np.ndarray]:
         """The per-texel parameters as (H, W, ...) maps (texels not fitted: zero)."""

@@ -182,6 +182,33 @@ def comparison_figure(path, images: dict[str, np.ndarray], reference: str, title
     return _save(fig, path)
 
 
+def brdf_slices_figure(path, slices: dict, view_theta: float, title: str) -> Path:
+    """Line plots of :func:`fitter.roundtrip.brdf_slices`: the mirror configuration over θ
+    (the rig's view polar angle ``view_theta`` dashed), then one panel per fixed θ_o."""
+    plt = _plt()
+    planes = slices["plane_of_incidence"]
+    fig, ax = plt.subplots(1, 1 + len(planes), figsize=(3.2 * (1 + len(planes)), 3.0), dpi=90,
+                           squeeze=False)
+    ax = ax[0]
+    for n, v in slices["mirror"].items():
+        ax[0].plot(slices["theta_deg"], v, label=n)
+    ax[0].axvline(view_theta, color="0.5", ls="--", lw=0.8)
+    ax[0].set(xlabel="θ_i = θ_o (deg)", title="mirror configuration")
+    for a, (t, curves) in zip(ax[1:], planes.items()):
+        for n, v in curves.items():
+            if n != "theta_i_deg":
+                a.plot(curves["theta_i_deg"], v, label=n)
+        a.set(xlabel="θ_i (deg; < 0: mirror side)", title=f"plane of incidence, θ_o = {t}°")
+    for a in ax:
+        a.set_yscale("log")
+        a.tick_params(labelsize=7)
+    ax[0].set_ylabel("f (1/sr)")
+    ax[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def ndf_disc(grid: NDFGrid, table, n: int = 129) -> np.ndarray:
     """The NDF on the projected disc (x, y) = (sin θ cos φ, sin θ sin φ); NaN outside."""
     x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))

@@ -331,17 +331,23 @@ def texel_radiance(manifest: Manifest, brdf_fn, chunk_evals: int = 1 << 20) -> n
     return out.reshape(-1, h, w, 3)
 
 
-def baseline_brdf(model):
-    """``brdf_fn`` of a fitted baseline, whose texels are in row-major order."""
+def baseline_brdf(model, height: int, width: int):
+    """``brdf_fn`` of a baseline fitted to every texel of a ``height`` × ``width`` grid."""
+    index = np.full((height, width), -1)
+    index[model.rows_, model.cols_] = np.arange(len(model.rows_))
+
     def f(rows, cols, wi, wo):
-        return model.predict(wi, wo)
+        texels = index[rows, cols]
+        if np.any(texels < 0):
+            raise ValueError("the baseline was not fitted at some of the texels asked for")
+        return model.predict(wi, wo, texels)
     return f
 
 
 def _methods_brdf(gt: GroundTruth, fit: Material, baselines: dict):
     fns = {GT: gt.brdf, FIT: material_brdf_fn(fit)}
     for name, m in baselines.items():
-        fns[LABELS.get(name, name)] = baseline_brdf(m)
+        fns[LABELS.get(name, name)] = baseline_brdf(m, fit.height, fit.width)
     return fns
 
 
@@ -377,6 +383,45 @@ def texel_masks(material: Material, name: str) -> np.ndarray | None:
     rot = material.grid.rotate(m[material.ndf_index.ravel()].astype(np.float32),
                                material.rotation.ravel())
     return rot.reshape(material.height, material.width, *material.grid.shape) > 0.5
+
+
+#: Polar angles (degrees) of the BRDF slices of the report and the fixed view elevations
+#: of its plane-of-incidence slices.
+SLICE_THETA = np.linspace(2.0, 86.0, 43)
+SLICE_VIEWS = (20.0, 45.0, 70.0)
+
+
+def _direction(theta_deg, phi):
+    t = np.radians(theta_deg)
+    return np.stack([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)], -1)
+
+
+def brdf_slices(fns: dict, texel, view_azimuth: float) -> dict:
+    """Luminance of each method's BRDF (``fns``: name → brdf_fn) at one ``texel`` (row,
+    col) along the curves the report plots, in the plane of the rig's camera azimuth
+    ``view_azimuth`` (texel frame, radians): the mirror configuration θ_i = θ_o = θ over
+    θ, where the specular peak sits (the rig sees it only near its camera's elevation),
+    and the plane of incidence at each θ_o of SLICE_VIEWS over a signed θ_i (negative:
+    on the mirror side)."""
+    from .partial import LUMINANCE
+
+    def luminance(fn, wi, wo):
+        n = len(wo)
+        rows, cols = np.full(n, texel[0]), np.full(n, texel[1])
+        return (fn(rows, cols, wi[None], wo)[0] @ LUMINANCE).tolist()
+
+    wo = _direction(SLICE_THETA, view_azimuth)
+    mirror = wo * np.array([-1.0, -1.0, 1.0])
+    out = {"texel": [int(t) for t in texel], "view_azimuth_deg": float(np.degrees(view_azimuth)),
+           "theta_deg": SLICE_THETA.tolist(),
+           "mirror": {n: luminance(f, mirror, wo) for n, f in fns.items()}, "plane_of_incidence": {}}
+    signed = np.concatenate([-SLICE_THETA[::-1], SLICE_THETA])
+    wi = _direction(np.abs(signed), view_azimuth + np.where(signed < 0, np.pi, 0.0))
+    for t in SLICE_VIEWS:
+        wo = np.broadcast_to(_direction(t, view_azimuth), wi.shape)
+        out["plane_of_incidence"][f"{t:g}"] = {"theta_i_deg": signed.tolist(),
+                                               **{n: luminance(f, wi, wo) for n, f in fns.items()}}
+    return out
 
 
 def ndf_errors(gt: Material, fit: Material, partial: Material) -> dict:
@@ -552,6 +597,19 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
                                             f"bottom: |error| ×4."))
 
     with stage("figures"):
+        centre = (h // 2, w // 2)
+        cam = manifest.camera.position - manifest.sample.texel_positions()[centre]
+        summary["brdf_slices"] = brdf_slices(fns, centre, float(np.arctan2(cam[1], cam[0])))
+        elev = float(np.degrees(np.arctan2(cam[2], np.hypot(cam[0], cam[1]))))
+        p = rep.brdf_slices_figure(fig_dir / "brdf_slices.png", summary["brdf_slices"], 90.0 - elev,
+                                   f"BRDF slices at texel {list(centre)} (luminance)")
+        figures["slices"] = [(p, "The BRDF (luminance) of the centre texel along two kinds of curve, in the "
+                                 "plane of the rig's camera azimuth. Left: the mirror configuration "
+                                 "θ_i = θ_o = θ, where the specular peak sits; the rig's camera sees it only "
+                                 f"near θ = {90.0 - elev:.0f}° (dashed), elsewhere each model extrapolates "
+                                 "with its own form (the microfacet models with 1/(4σ(i)σ(o)), Ward with "
+                                 "1/√(cos θ_i cos θ_o)). Right: the plane of incidence at fixed θ_o over θ_i "
+                                 "(negative: the mirror side).")]
         texs = chosen_texels(h, w, config.ndf_texels)
         ggx_mat = baseline_materials.get("ggx_aniso")
         p = rep.ndf_figure(fig_dir / "ndf_texels.png", fit.grid, _ndf_rows(gt, fit, partial, ggx_mat, texs),
@@ -697,6 +755,7 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
     if "ndf_errors" in summary:
         nd = rep.html_table({"fit vs ground truth": summary["ndf_errors"]}, list(summary["ndf_errors"]))
     sections.append(("NDFs", nd, figures["ndf"]))
+    sections.append(("BRDF slices", "", figures.get("slices", [])))
     eta = summary["fit_eta"]
     sections.append(("Parameter maps", f"<p>Mean coverage of the fit {summary['coverage_mean']:.3f}; fitted η "
                      f"(5th/50th/95th percentile) {', '.join(f'{v:.3g}' for v in eta['percentiles_5_50_95'])}, "

@@ -109,10 +109,13 @@ def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
     assert set(rep["views_noise_floor"]) == set(rep["views"]) and "noise floor of the views" in res.output
     html = (out / "index.html").read_text()
     for png in ["figures/ndf_texels.png", "figures/maps.png", "figures/psnr.png",
-                "figures/view_sphere_envmap.png"]:
+                "figures/view_sphere_envmap.png", "figures/brdf_slices.png"]:
         assert (out / png).stat().st_size > 5000 and png in html
     assert (out / "scenes" / "sphere_point_tabulated.xml").is_file()
     assert rep["ndf_errors"]["observed_bins"] < 0.1
+    slices = rep["brdf_slices"]
+    assert set(slices["mirror"]) == {"ground truth", FIT, "Ward iso", "Ward aniso", "GGX aniso"}
+    assert set(slices["plane_of_incidence"]) == {"20", "45", "70"}
 
 
 def test_demo_rig_satin_held_out_lights_reach_40_db(tmp_path):
@@ -159,6 +162,32 @@ def test_novel_views_resolve_glossy_materials_under_the_environment_map(tmp_path
     ref = render_views(bsdf, assets, view, 48, 512, seed=1)[view[0]]["m"]
     test = render_views(bsdf, assets, view, 48, 64, seed=0)[view[0]]["m"]
     assert rep.image_metrics(ref, test, object_mask(assets["sphere"], 48))["psnr"] > 30.0
+
+
+def test_brdf_slices_follow_the_closed_form_along_the_mirror_and_the_plane_of_incidence():
+    """The report's BRDF slices: for a tabulated GGX material, the mirror configuration
+    (h = n, θ_d = θ) gives a_d/π + k_s F̂(cos θ) D(n) / (4 σ(θ)²) with D(n) = 1/(π α²)
+    and σ = cos θ (1 + Λ) (Heitz 2014); the plane of
+    incidence at θ_o = 45° peaks at θ_i = −45° (within ±70°)."""
+    from fitter.partial import LUMINANCE
+    from fitter.roundtrip import SLICE_THETA, brdf_slices
+    from microfacet import analytic, ops
+    from microfacet.reference import material_brdf_fn
+
+    alpha, ks, albedo, eta = 0.1, 0.5, 0.1, 1.6
+    mat = tabulate_material("ggx", alpha, alpha, ks=ks, albedo=(albedo,) * 3, eta=eta, texels=(2, 2))
+    s = brdf_slices({"m": material_brdf_fn(mat)}, (1, 0), np.pi)
+    theta = np.radians(SLICE_THETA)
+    k = np.stack([np.sin(theta), 0 * theta, np.cos(theta)], -1)
+    sigma = np.cos(theta) * (1.0 + analytic.ggx_lambda(k, alpha, alpha))
+    expect = (albedo / np.pi + ks * ops.fresnel_normalised(ops.NP, np.cos(theta), eta)
+              / (np.pi * alpha**2 * 4.0 * sigma**2)) * LUMINANCE.sum()
+    ok = SLICE_THETA < 80.0       # the σ table is coarse at the horizon
+    np.testing.assert_allclose(np.array(s["mirror"]["m"])[ok], expect[ok], rtol=0.03)
+    plane = s["plane_of_incidence"]["45"]
+    near = np.abs(plane["theta_i_deg"]) <= 70.0     # beyond, F̂ and σ make grazing light brighter
+    peak = np.array(plane["theta_i_deg"])[near][np.argmax(np.array(plane["m"])[near])]
+    assert peak == pytest.approx(-45.0, abs=2.0)
 
 
 def test_render_command(tmp_path, capsys):
