@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--spp", type=int, default=RoundTripConfig.spp)
     ap.add_argument("--reference-spp", type=int, default=RoundTripConfig.reference_spp)
+    ap.add_argument("--pool-eta", action="store_true", help="fit one η per sample (fit --pool-eta)")
     ap.add_argument("--only", nargs="*", default=None, help="names to run (default, or RGL file stems)")
     args = ap.parse_args(argv)
 
@@ -44,7 +45,7 @@ def main(argv=None) -> int:
     for name, gt in cases:
         cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=tuple(args.texels),
                               resolution=args.resolution, spp=args.spp,
-                              reference_spp=args.reference_spp, progress=False)
+                              reference_spp=args.reference_spp, pool_eta=args.pool_eta, progress=False)
         t0 = time.perf_counter()
         s = run_roundtrip(gt, Path(args.out) / name, cfg)
         wall = time.perf_counter() - t0

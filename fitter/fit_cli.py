@@ -7,6 +7,12 @@ synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.partial
 redoes σ, the observed bins, k_s and η with the completed tables (method.md §5.5).
 :func:`fit_capture` is the same pipeline for Python callers (``fit-material roundtrip``).
 
+With ``--pool-eta`` (for a sample of one material, whatever its orientation pattern), a
+first pass searches η per texel and the whole fit then holds their median
+(:func:`pooled_eta`): with one view, a texel's NDF and Fresnel rise are confounded bin by
+bin, so its own η is fixed only by the shape prior and scatters (to the ends of the
+search range where the camera hides part of a lobe), while their median is stable.
+
 Resumable: each chunk's result is a checkpoint file in the work folder (``--work``, by
 default ``.<MATERIAL>.work`` beside the output); a rerun with the same capture and
 options skips finished chunks. The work folder is removed after a successful run unless
@@ -99,6 +105,16 @@ class FitResult:
     stats: dict
 
 
+def pooled_eta(eta, ok) -> float:
+    """One η for a sample of one material: the median of the per-texel η of the fitted
+    texels ``ok``, taken in log(η − 1) (the search's own scale, where the range's ends are
+    equally far from a dielectric's 1.5)."""
+    e = np.asarray(eta, np.float64)[np.asarray(ok, bool)]
+    if e.size == 0:
+        raise ValueError("no texel could be fitted, so there is no η to pool")
+    return float(1.0 + np.exp(np.median(np.log(np.maximum(e - 1.0, 1e-9)))))
+
+
 def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=None) -> Material:
     n = w * h
     return Material(
@@ -112,16 +128,19 @@ def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=Non
 
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
-                synthesis: bool = True, strict: bool = False, restart: bool = False,
-                keep_work: bool = False, progress: bool = True) -> FitResult:
+                pool_eta: bool = False, synthesis: bool = True, strict: bool = False,
+                restart: bool = False, keep_work: bool = False, progress: bool = True) -> FitResult:
     """The pipeline of the module docstring on the capture folder ``capture``; writes the
-    material folder ``out`` (checkpoints in ``work``, default ``.OUT.work`` beside it)."""
+    material folder ``out`` (checkpoints in ``work``, default ``.OUT.work`` beside it).
+    ``eta`` fixes η; ``pool_eta`` fixes it to :func:`pooled_eta` of a first per-texel pass."""
+    if pool_eta and eta is not None:
+        raise ValueError("give either a fixed eta or pool_eta, not both")
     capture, out = Path(capture), Path(out)
     manifest = Manifest.load(capture)
     w, h = manifest.sample.texels
     n = w * h
     options = {"iterations": iterations, "tol": tol, "lobes": lobes, "eta": eta,
-               "grid": grid.to_json(), "strict": strict}
+               "pool_eta": pool_eta, "grid": grid.to_json(), "strict": strict}
     work = Path(work) if work else out.parent / f".{out.name}.work"
     _prepare_work(work, _work_key(capture, manifest, options), restart)
     kw = dict(n_iter=iterations, tol=tol, n_lobes=lobes, eta=eta, chunk=chunk)
@@ -129,8 +148,12 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
     def run(stage, fit_one):
         return _run_chunks(stage, capture, manifest, work, n, chunk, fit_one, strict, progress)
 
+    stats = {}
+    if pool_eta:
+        search, _ = run("eta-search", lambda s, sel: PartialNDFFit(grid, **kw).fit(s))
+        kw["eta"] = options["pooled_eta"] = stats["pooled_eta"] = pooled_eta(search["eta"], search["ok"])
     first, exclusions = run("fit", lambda s, sel: PartialNDFFit(grid, **kw).fit(s))
-    stats = {"iterations": len(first["history"])}
+    stats["iterations"] = len(first["history"])
     partial = _material(grid, first, w, h, provenance={"stage": "partial", "capture": str(capture)})
     res, synthesized, confidence, stages = first, None, None, ["partial fit"]
     if synthesis:
@@ -171,18 +194,22 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
 @lobes_option
 @click.option("--eta", type=click.FloatRange(min=1.0), default=None,
               help="fix η instead of fitting it")
+@click.option("--pool-eta", is_flag=True,
+              help="one η for the whole sample (of one material): the median of a first per-texel search")
 @click.option("--grid", "grid_shape", type=(int, int), default=(32, 96), show_default=True,
               metavar="NTHETA NPHI", help="NDF table layout")
 @click.option("--no-synthesis", is_flag=True, help="keep the partial NDFs (fallback in unobserved bins)")
 @click.option("--strict", is_flag=True, help="fail on any missing or corrupt image instead of excluding it")
 @click.option("--restart", is_flag=True, help="ignore existing checkpoints")
 @click.option("--keep-work", is_flag=True, help="keep the checkpoint folder after success")
-def fit(capture, out, work, chunk, iterations, tol, lobes, eta, grid_shape, no_synthesis,
+def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_shape, no_synthesis,
         strict, restart, keep_work):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
+    if pool_eta and eta is not None:
+        raise click.UsageError("--eta and --pool-eta exclude each other")
     r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
-                    eta=eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis, strict=strict,
-                    restart=restart, keep_work=keep_work)
+                    eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
+                    strict=strict, restart=restart, keep_work=keep_work)
     for line in summarize_exclusions(r.exclusions):
         click.echo(f"warning: {line}", err=True)
     mat = r.material

@@ -558,8 +558,8 @@ class PartialNDFFit:
     ``diffuse_percentile`` for the first diffuse estimate; ``n_eta`` η candidates;
     ``chunk`` texels processed at once; ``raster``/``close`` define the observed region;
     ``init`` the starting guess for σ: None (σ = 1 on the first pass, method.md §5.4) or
-    tables (nt, nphi) / (N, nt, nphi) from which σ is computed; ``eta`` fixes η instead of
-    fitting it; ``n_lobes`` lobes in the shape prior (1 for single-lobe materials, 2 for
+    tables (nt, nphi) / (N, nt, nphi) from which σ is computed; ``eta`` fixes η (one value,
+    or one per texel) instead of fitting it; ``n_lobes`` lobes in the shape prior (1 for single-lobe materials, 2 for
     satin-like ones, or "auto": 1 or 2 per texel, chosen by misfit at the end of round 0
     and then held), ``sweeps``/``warm_sweeps`` their EM rounds (cold / warm-started);
     ``eta_rounds`` η searches, each followed by the fixed-point iteration at that η;
@@ -619,6 +619,7 @@ class PartialNDFFit:
         self.lobe_ = np.zeros((n, 2 if self.n_lobes == "auto" else self.n_lobes, 6))
         self.lobe_count_ = np.zeros(n, np.int64)
         histories, self.phase_histories_ = [], []
+        fixed = None if self.eta is None else np.broadcast_to(np.asarray(self.eta, np.float64), (n,))
         starts = range(0, n, self.chunk)
         if self.progress:
             from tqdm import tqdm
@@ -626,7 +627,8 @@ class PartialNDFFit:
         for a in starts:
             sel = slice(a, min(a + self.chunk, n))
             base = None if base_tables is None else np.asarray(base_tables)[sel]
-            histories.append(self._fit_chunk(samples.subset(sel), sel, base))
+            histories.append(self._fit_chunk(samples.subset(sel), sel, base,
+                                             None if fixed is None else fixed[sel]))
         m = max(len(h) for h in histories)
         w = np.array([min(self.chunk, n - a) for a in range(0, n, self.chunk)], float)
         padded = np.array([np.pad(h, (0, m - len(h))) for h in histories])
@@ -656,7 +658,7 @@ class PartialNDFFit:
         t = np.asarray(self.init, np.float64).reshape(-1, self.grid.size)
         return np.broadcast_to(self.grid.normalise(t), (n, self.grid.size))
 
-    def _fit_chunk(self, s: TexelSamples, sel, base_tables):
+    def _fit_chunk(self, s: TexelSamples, sel, base_tables, fixed_eta):
         """Rounds of [η search (except in round 0), then the σ/D fixed-point iteration at
         that η until the tables change by less than ``tol``]. η is held during each
         iteration: searching it while σ, a_d and the lobes are still moving lets the
@@ -671,9 +673,9 @@ class PartialNDFFit:
         tables = self._initial_tables(n)
         if tables is None and base is not None:
             tables = base
-        eta = np.full(n, float(self.eta if self.eta is not None else ETA_START))
+        eta = np.full(n, ETA_START) if fixed_eta is None else np.array(fixed_eta, np.float64)
         history, phases, prev, lobe = [], [], None, None
-        rounds = 1 if self.eta is not None else 1 + self.eta_rounds
+        rounds = 1 if fixed_eta is not None else 1 + self.eta_rounds
         for rnd in range(rounds):
             if rnd > 0:
                 if rnd == 1:

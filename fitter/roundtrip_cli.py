@@ -35,6 +35,9 @@ def _common(f):
         click.option("--noise", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
                      help="relative sensor noise of the simulated capture"),
         lobes_option,
+        click.option("--pool-eta/--per-texel-eta", default=None,
+                     help="one η for the whole sample (fit --pool-eta; for samples of one material) or "
+                          "one per texel  [default: per texel; the demo pools]"),
         click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
                      help="hold out every k-th light from the fit"),
         click.option("--resolution", type=click.IntRange(min=8), default=128, show_default=True,
@@ -51,10 +54,11 @@ def _common(f):
     return f
 
 
-def _config(geometry, rig, capture, noise, lobes, heldout_every, resolution, spp, reference_spp, no_render,
-            quiet, **extra) -> RoundTripConfig:
+def _config(geometry, rig, capture, noise, lobes, pool_eta, heldout_every, resolution, spp, reference_spp,
+            no_render, quiet, **extra) -> RoundTripConfig:
     """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
     return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, lobes=lobes,
+                           pool_eta=bool(pool_eta),
                            heldout_every=heldout_every, resolution=resolution, spp=spp,
                            reference_spp=reference_spp,
                            render=not no_render, progress=not quiet, **extra)
@@ -96,6 +100,9 @@ def roundtrip(gt, out, texels, **opts):
 @_common
 def demo(out, **opts):
     """The round trip on the embedded default ground truth (a procedural anisotropic
-    satin, scenes/default_gt.json), sized for a few minutes on 2 cores."""
+    satin, scenes/default_gt.json), sized for a few minutes on 2 cores. The satin is one
+    material at every orientation, so its fit pools η unless --per-texel-eta is given."""
+    if opts["pool_eta"] is None:
+        opts["pool_eta"] = True
     _run(str(DEFAULT_GT), out, _config(**opts, texels=DEMO_TEXELS,
                                        rig_overrides=DEMO_RIG if opts["rig"] is None else {}))

@@ -51,6 +51,29 @@ def test_fit_writes_a_partial_material(capture, tmp_path, capsys):
     assert not (tmp_path / ".mat.work").exists()          # removed after success
 
 
+def test_pooled_eta_is_one_median_robust_to_the_ends_of_the_range(capture, tmp_path, capsys):
+    """--pool-eta: one η for the sample, the median (in log(η − 1)) of a first per-texel
+    search, so texels whose search ran to an end of the range (1.2, 20) do not count; it
+    excludes --eta."""
+    from fitter.fit_cli import pooled_eta
+
+    eta = np.array([1.2, 1.2, 1.2, 1.45, 1.5, 1.5, 1.55, 1.6, 20.0, 20.0, 3.0])
+    assert pooled_eta(eta, np.ones(11, bool)) == pytest.approx(1.5)
+    assert pooled_eta(eta, eta < 2) == pytest.approx(1.0 + np.sqrt(0.45 * 0.5))   # even count
+    with pytest.raises(ValueError, match="no texel"):
+        pooled_eta(eta, np.zeros(11, bool))
+    folder, _ = capture
+    out = tmp_path / "mat"
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--pool-eta"], capsys)
+    assert code == 0, stdout
+    mat = Material.load(out)
+    pooled = mat.provenance["options"]["pooled_eta"]
+    assert np.all(mat.eta == np.float32(pooled)) and abs(pooled - 1.5) < 0.05
+    assert np.abs(mat.ks / 0.2 - 1).max() < 0.03
+    code, _, err = _run(["fit", str(folder), "-o", str(out), "--pool-eta", "--eta", "1.5"], capsys)
+    assert code == 2 and "--pool-eta" in err
+
+
 def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):
     folder, _ = capture
     out, work = tmp_path / "mat", tmp_path / "work"

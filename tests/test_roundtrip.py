@@ -119,13 +119,14 @@ def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
 
 
 def test_demo_rig_satin_held_out_lights_reach_40_db(tmp_path):
-    """Must-show 2 in the demo's own rig geometry (the default satin brushed in circles,
-    12 × 12 texels, closed-form capture): held-out lights ≥ 40 dB. Texels whose lobes the
-    45° camera sees only in part need the gaps between LED tracks filled from their
-    angular neighbours (fitter.partial.fill_on_disk); filled in (ring, φ) index space
-    they gave 37-38 dB."""
+    """Must-show 2 in the demo's own rig geometry and fit (the default satin brushed in
+    circles, 12 × 12 texels, closed-form capture, one pooled η as the demo fits it):
+    held-out lights ≥ 40 dB (40.4; 40.8 with per-texel η). Texels whose lobes the 45°
+    camera sees only in part need the gaps between LED tracks filled from their angular
+    neighbours (fitter.partial.fill_on_disk); filled in (ring, φ) index space they gave
+    37-38 dB."""
     cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
-                          progress=False)
+                          pool_eta=True, progress=False)
     held = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)["held_out_lights"]
     assert held[FIT]["psnr"] >= 40.0
     assert held[FIT]["psnr"] > max(held[n]["psnr"] for n in ("Ward iso", "Ward aniso", "GGX aniso")) + 10.0
