@@ -199,9 +199,13 @@ def brdf_slices_figure(path, slices: dict, view_theta: float, title: str) -> Pat
             if n != "theta_i_deg":
                 a.plot(curves["theta_i_deg"], v, label=n)
         a.set(xlabel="θ_i (deg; < 0: mirror side)", title=f"plane of incidence, θ_o = {t}°")
+    ref = np.concatenate([np.asarray(next(iter(slices["mirror"].values())))]
+                         + [np.asarray(c[n]) for c in planes.values() for n in list(c)[1:2]])
+    lo = max(ref[ref > 0].min() / 20.0, 1e-30) if np.any(ref > 0) else None
     for a in ax:
         a.set_yscale("log")
-        a.tick_params(labelsize=7)
+        a.set_ylim(bottom=lo)       # the reference's range: a lobe falling to 1e-15 would hide it
+        a.tick_params(labelsize=7, which="both")
     ax[0].set_ylabel("f (1/sr)")
     ax[0].legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
