@@ -244,16 +244,13 @@ class AnalyticBaseline:
         rho = np.nan_to_num(np.asarray(samples.rho, np.float64))
         w2, _ = _weights(samples)
         n = wi.shape[1]
-        thetas = []
+        thetas, albedo, ks, rss = [], [], [], []
         for a in range(0, n, self.chunk):   # bounded memory for any texel count
             s = slice(a, a + self.chunk)
-            thetas.append(self._fit_chunk(wi[:, s], wo[s], rho[:, s], w2[:, s]))
+            theta = self._fit_chunk(wi[:, s], wo[s], rho[:, s], w2[:, s])
+            al, k, r = self._rss(wi[:, s], wo[s], rho[:, s], w2[:, s], theta)   # colours on all samples
+            thetas.append(theta), albedo.append(al), ks.append(k), rss.append(r)
         theta = np.concatenate(thetas) if thetas else np.zeros((0, len(self.theta_names)))
-        albedo, ks, rss = [], [], []
-        for a in range(0, n, self.chunk):
-            s = slice(a, a + self.chunk)
-            al, k, r = self._rss(wi[:, s], wo[s], rho[:, s], w2[:, s], theta[s])
-            albedo.append(al), ks.append(k), rss.append(r)
         self.theta_ = theta
         self.params_ = dict(self._decode(theta), albedo=np.concatenate(albedo),
                             ks=np.concatenate(ks))
