@@ -1,9 +1,10 @@
 """From a capture folder to per-texel BRDF samples (method.md §5, step 1).
 
-The sample is planar, so every image is rectified onto the texel grid by the homography
-of the plane z = 0 (:func:`plane_homography`): each texel centre X is mapped to its
-continuous pixel position and the image is sampled there bilinearly (pixel centres at
-(col + ½, row + ½), capture.py). The radiance I_q(X) becomes a BRDF sample
+The sample is planar, so every image is rectified onto the texel grid by the camera's
+pinhole projection (:meth:`microfacet.capture.Camera.project`; on the plane z = 0 it is
+the homography H = K [r₁ r₂ t]): each texel centre X is mapped to its continuous pixel
+position and the image is sampled there bilinearly (pixel centres at (col + ½, row + ½),
+capture.py). The radiance I_q(X) becomes a BRDF sample
 
     ρ_q(X) = I_q(X) · ||P_q − X||² / (L_q (n·i_q))      (microfacet.radiometry)
 
@@ -87,19 +88,6 @@ def texel_geometry(manifest: Manifest, rows, cols):
     return x, wi, dist2, view_directions(manifest.camera.position, x)
 
 
-def plane_homography(camera: Camera) -> np.ndarray:
-    """3×3 H with (u, v, 1) ∝ H (x, y, 1) for points (x, y, 0) of the sample plane:
-    H = K [r₁ r₂ t] (the pinhole model of capture.py restricted to z = 0)."""
-    k = np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
-    return k @ np.column_stack([camera.rotation[:, 0], camera.rotation[:, 1], camera.translation])
-
-
-def rectify_positions(camera: Camera, points) -> np.ndarray:
-    """Continuous pixel positions (N, 2) of plane points (N, 3) through the homography."""
-    p = np.column_stack([points[:, 0], points[:, 1], np.ones(len(points))]) @ plane_homography(camera).T
-    return p[:, :2] / p[:, 2:3]
-
-
 def bilinear_taps(camera: Camera, uv):
     """Integer pixel indices (N, 4) × 2 and weights (N, 4) of the bilinear footprint of
     each position, and which positions have their whole footprint inside the image."""
@@ -129,7 +117,7 @@ def extract_samples(folder, manifest: Manifest | None = None, texels=None, stric
     cam = manifest.camera
     rows, cols = texel_indices(manifest, texels)
     x, wi, dist2, wo = texel_geometry(manifest, rows, cols)
-    prow, pcol, pw, inside = bilinear_taps(cam, rectify_positions(cam, x))
+    prow, pcol, pw, inside = bilinear_taps(cam, cam.project(x))
     q, n = wi.shape[:2]
     radiance = np.zeros((q, n, 3))
     valid = np.broadcast_to(inside, (q, n)).copy()

@@ -4,8 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fitter.samples import (extract_samples, plane_homography, rectify_positions,
-                            reference_samples, summarize_exclusions)
+from fitter.samples import extract_samples, reference_samples, summarize_exclusions
 from microfacet.capture import Manifest
 from microfacet.exr import FormatError, read_channel, write_exr
 from microfacet.procedural import tabulate_material
@@ -30,12 +29,15 @@ def _copy(src, dst):
     return dst
 
 
-def test_homography_is_the_camera_on_the_plane():
-    m = test_manifest(texels=(4, 4))
+def test_projection_of_the_plane_is_its_homography():
+    """On z = 0 the pinhole projection the samples use is the homography H = K [r₁ r₂ t]."""
+    c = test_manifest(texels=(4, 4)).camera
     pts = np.random.default_rng(0).uniform(-0.005, 0.005, (50, 3))
     pts[:, 2] = 0
-    np.testing.assert_allclose(rectify_positions(m.camera, pts), m.camera.project(pts), atol=1e-9)
-    assert plane_homography(m.camera).shape == (3, 3)
+    h = np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1]]) @ np.column_stack(
+        [c.rotation[:, 0], c.rotation[:, 1], c.translation])
+    p = np.column_stack([pts[:, :2], np.ones(50)]) @ h.T
+    np.testing.assert_allclose(c.project(pts), p[:, :2] / p[:, 2:], atol=1e-9)
 
 
 def test_samples_match_the_brdf(capture):
