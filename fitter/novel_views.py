@@ -156,18 +156,21 @@ def _camera(shape_file) -> dict:
     return CAMERAS.get(Path(shape_file).stem, CAMERAS["sphere"])
 
 
-def scene_dict(shape_file, lighting: str, bsdf: dict, envmap_file=None, resolution: int = 128,
-               spp: int = 64) -> dict:
-    """A Mitsuba scene dictionary for one view and one BSDF."""
-    import mitsuba as mi
+class LookAt(tuple):
+    """A camera transform (origin, target, up) in a scene description: Mitsuba's
+    ``ScalarTransform4f().look_at`` in a dictionary, ``<lookat>`` in XML."""
 
+
+def _scene(shape_file, lighting: str, bsdf: dict, envmap_file, resolution: int, spp: int) -> dict:
+    """The scene of one view and one BSDF as a plain description (Mitsuba's dictionary
+    layout, with the camera as a :class:`LookAt`), which :func:`scene_dict` and
+    :func:`scene_xml` write out."""
     c = _camera(shape_file)
     scene = {
         "type": "scene",
         "integrator": dict(INTEGRATOR),
-        "sensor": {"type": "perspective", "fov": c["fov"],
-                   "to_world": mi.ScalarTransform4f().look_at(origin=c["origin"], target=c["target"],
-                                                              up=c["up"]),
+        "sensor": {"type": "perspective", "fov": float(c["fov"]),
+                   "to_world": LookAt((c["origin"], c["target"], c["up"])),
                    "sampler": {"type": "independent", "sample_count": spp},
                    "film": {"type": "hdrfilm", "width": resolution, "height": resolution,
                             "rfilter": {"type": "box"}, "pixel_format": "rgb"}},
@@ -176,59 +179,67 @@ def scene_dict(shape_file, lighting: str, bsdf: dict, envmap_file=None, resoluti
     if lighting == "envmap":
         scene["light"] = {"type": "envmap", "filename": str(envmap_file)}
     elif lighting == "point":
-        scene["light"] = {"type": "point", "position": list(POINT_LIGHT["position"]),
+        scene["light"] = {"type": "point", "position": tuple(POINT_LIGHT["position"]),
                           "intensity": {"type": "rgb", "value": POINT_LIGHT["intensity"]}}
     else:
         raise ValueError(f"unknown lighting {lighting!r}")
     return scene
 
 
-def _xml_integrator() -> str:
-    """INTEGRATOR (integer properties only) as scene XML."""
-    props = "".join(f'    <integer name="{k}" value="{v}"/>\n' for k, v in INTEGRATOR.items() if k != "type")
-    return f'  <integrator type="{INTEGRATOR["type"]}">\n{props}  </integrator>\n'
+def scene_dict(shape_file, lighting: str, bsdf: dict, envmap_file=None, resolution: int = 128,
+               spp: int = 64) -> dict:
+    """A Mitsuba scene dictionary for one view and one BSDF (``bsdf``: a dictionary or
+    a loaded BSDF)."""
+    import mitsuba as mi
+
+    scene = _scene(shape_file, lighting, bsdf, envmap_file, resolution, spp)
+    origin, target, up = scene["sensor"]["to_world"]
+    scene["sensor"]["to_world"] = mi.ScalarTransform4f().look_at(origin=origin, target=target, up=up)
+    return scene
 
 
-def _xml_bsdf(bsdf: dict, indent: str) -> str:
-    props = "".join(f'{indent}  <string name="{k}" value="{v}"/>\n' for k, v in bsdf.items() if k != "type")
-    return f'{indent}<bsdf type="{bsdf["type"]}">\n{props}{indent}</bsdf>\n'
+#: XML tag of each plugin entry of the description (the rest take their key's plugin type).
+_XML_TAGS = {"object": "shape", "light": "emitter"}
+
+
+def _xml(key: str, value, indent: str, rel) -> str:
+    """One entry of a scene description as Mitsuba 3 XML; ``rel`` rewrites file names."""
+    if isinstance(value, LookAt):
+        o, t, u = (", ".join(map(str, v)) for v in value)
+        return (f'{indent}<transform name="{key}">\n{indent}  <lookat origin="{o}" target="{t}" up="{u}"/>\n'
+                f'{indent}</transform>\n')
+    if isinstance(value, dict) and value.get("type") == "rgb":
+        return f'{indent}<rgb name="{key}" value="{value["value"]}"/>\n'
+    if isinstance(value, dict):
+        tag, body = _XML_TAGS.get(key, key), "".join(_xml(k, v, indent + "  ", rel)
+                                                     for k, v in value.items() if k != "type")
+        if not body:
+            return f'{indent}<{tag} type="{value["type"]}"/>\n'
+        return f'{indent}<{tag} type="{value["type"]}">\n{body}{indent}</{tag}>\n'
+    if isinstance(value, tuple):
+        return f'{indent}<point name="{key}" value="{", ".join(map(str, value))}"/>\n'
+    kind = "boolean" if isinstance(value, bool) else "integer" if isinstance(value, int) else \
+        "float" if isinstance(value, float) else "string"
+    if key == "filename":
+        value = rel(value)
+    return f'{indent}<{kind} name="{key}" value="{str(value).lower() if kind == "boolean" else value}"/>\n'
 
 
 def scene_xml(path, shape_file, lighting: str, bsdf: dict, envmap_file=None,
               resolution: int = 128, spp: int = 64) -> Path:
-    """The same scene as :func:`scene_dict`, as an XML file for ``fit-material render``.
+    """The scene of :func:`scene_dict`, as an XML file for ``fit-material render``.
 
-    ``bsdf`` holds string properties only (``{"type": "tabulated_microfacet",
-    "filename": ...}``); paths are written relative to the file where possible.
+    ``bsdf`` holds plain properties only (``{"type": "tabulated_microfacet",
+    "filename": ...}``); file names are written relative to the XML file.
     """
     path = Path(path)
-    c = _camera(shape_file)
 
     def rel(p):
         return os.path.relpath(Path(p).resolve(), path.parent.resolve())
 
-    bsdf = {k: (rel(v) if k == "filename" else v) for k, v in bsdf.items()}
-    light = (f'  <emitter type="envmap">\n    <string name="filename" value="{rel(envmap_file)}"/>\n  </emitter>\n'
-             if lighting == "envmap" else
-             f'  <emitter type="point">\n    <point name="position" value="{", ".join(map(str, POINT_LIGHT["position"]))}"/>\n'
-             f'    <rgb name="intensity" value="{POINT_LIGHT["intensity"]}"/>\n  </emitter>\n')
-    text = (
-        '<scene version="3.0.0">\n'
-        + _xml_integrator() +
-        '  <sensor type="perspective">\n'
-        f'    <float name="fov" value="{c["fov"]}"/>\n'
-        '    <transform name="to_world">\n'
-        f'      <lookat origin="{", ".join(map(str, c["origin"]))}" target="{", ".join(map(str, c["target"]))}" '
-        f'up="{", ".join(map(str, c["up"]))}"/>\n'
-        '    </transform>\n'
-        f'    <sampler type="independent">\n      <integer name="sample_count" value="{spp}"/>\n    </sampler>\n'
-        f'    <film type="hdrfilm">\n      <integer name="width" value="{resolution}"/>\n'
-        f'      <integer name="height" value="{resolution}"/>\n      <rfilter type="box"/>\n'
-        '      <string name="pixel_format" value="rgb"/>\n    </film>\n'
-        '  </sensor>\n'
-        f'  <shape type="ply">\n    <string name="filename" value="{rel(shape_file)}"/>\n'
-        + _xml_bsdf(bsdf, "    ") + '  </shape>\n' + light + '</scene>\n')
-    return write_text_atomic(path, text)
+    scene = _scene(shape_file, lighting, bsdf, envmap_file, resolution, spp)
+    body = "".join(_xml(k, v, "  ", rel) for k, v in scene.items() if k != "type")
+    return write_text_atomic(path, f'<scene version="3.0.0">\n{body}</scene>\n')
 
 
 def object_mask(shape_file, resolution: int = 128) -> np.ndarray:

@@ -191,6 +191,26 @@ def test_brdf_slices_follow_the_closed_form_along_the_mirror_and_the_plane_of_in
     assert peak == pytest.approx(-45.0, abs=2.0)
 
 
+@pytest.mark.parametrize("lighting", ["point", "envmap"])
+def test_scene_xml_renders_as_the_scene_dict(tmp_path, lighting):
+    """The report's XML scenes are the scenes the round trip renders: one description,
+    written as a dictionary and as XML, gives the same image."""
+    import mitsuba as mi
+
+    from fitter.novel_views import scene_dict
+
+    mat = tabulate_material("ggx", 0.2, 0.1, ks=0.5, albedo=(0.2, 0.1, 0.1), texels=(2, 2))
+    mat.save(tmp_path / "mat")
+    assets = write_scene_assets(tmp_path / "scene")
+    bsdf = {"type": "tabulated_microfacet", "filename": str(tmp_path / "mat")}
+    xml = scene_xml(tmp_path / "scene" / "s.xml", assets["sphere"], lighting, bsdf, assets["envmap"], 24, 4)
+    from_xml = np.array(mi.render(mi.load_file(str(xml)), seed=3))
+    from_dict = np.array(mi.render(mi.load_dict(scene_dict(assets["sphere"], lighting, bsdf, assets["envmap"],
+                                                           24, 4)), seed=3))
+    assert from_dict.max() > 0.01
+    np.testing.assert_array_equal(from_xml, from_dict)
+
+
 def test_render_command(tmp_path, capsys):
     """``fit-material render`` renders a scene written for a material, to EXR and PNG;
     a broken scene is a one-line error naming the file, exit status 2."""
