@@ -58,22 +58,9 @@ def _rfft(a):
     return scipy.fft.rfft(np.asarray(a, dtype=np.float32), axis=-1)
 
 
-class TargetSpectra:
-    """φ-spectra of the target side of the correlations: m_x, g_x², g_x, each
-    (T, rings, n_freq)."""
-
-    def __init__(self, g, known):
-        m = known.astype(np.float32)
-        self.count = known.reshape(len(known), -1).sum(1)
-        self.parts = (_rfft(m), _rfft(g * g), _rfft(g))
-
-    def for_matmul(self):
-        """(n_freq, T, rings) layouts for :func:`correlations_all`."""
-        return tuple(np.ascontiguousarray(p.transpose(2, 0, 1)) for p in self.parts)
-
-
-class ExampleSpectra:
-    """φ-spectra of the example side of the correlations: m_y, g_y², g_y."""
+class _Spectra:
+    """φ-spectra of one side of the correlations: m, g², g, each (T, rings, n_freq), and
+    the count of known bins per texel."""
 
     def __init__(self, g, known):
         m = known.astype(np.float32)
@@ -82,11 +69,23 @@ class ExampleSpectra:
         self._mm = None
 
     def take(self, idx):
-        out = object.__new__(ExampleSpectra)
+        out = object.__new__(type(self))
         out.count = self.count[idx]
         out.parts = tuple(p[idx] for p in self.parts)
         out._mm = None
         return out
+
+
+class TargetSpectra(_Spectra):
+    """The target side: m_x, g_x², g_x."""
+
+    def for_matmul(self):
+        """(n_freq, T, rings) layouts for :func:`correlations_all`."""
+        return tuple(np.ascontiguousarray(p.transpose(2, 0, 1)) for p in self.parts)
+
+
+class ExampleSpectra(_Spectra):
+    """The example side: m_y, g_y², g_y."""
 
     def for_matmul(self):
         """Conjugated (n_freq, rings, T) layouts, computed once per round."""
