@@ -594,6 +594,7 @@ def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
     ref_known = np.broadcast_to(full, (len(ref_idx),) + grid.shape)
     ref_g, _ = shape_features(ref_tables, ref_known)
     ref_spec = ExampleSpectra(ref_g, ref_known)
+    ref_turn_g, ref_turn_m = Turnable(ref_g), Turnable(ref_known)     # once, not per chunk
     canonical = np.zeros((len(ref_idx),) + grid.shape)
     counts = np.zeros(len(ref_idx))
     rotation = np.empty(n, np.float32)
@@ -606,7 +607,7 @@ def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
         st = correlations_paired(ts, ref_spec.take(idx), grid.n_phi)
         dist = integer_distances(st, 1.0, grid.size, 0)
         sh = np.argmin(dist, axis=0)
-        angle, _, _ = refine_rotation(g, known, ref_g[idx], ref_known[idx], sh, 1.0, 0)
+        angle, _, _ = refine_rotation(g, known, ref_turn_g, ref_turn_m, sh, 1.0, 0, rows=idx)
         rotation[a:b] = angle
         back = grid.normalise(grid.rotate(d, -angle))
         np.add.at(canonical, idx, back)
