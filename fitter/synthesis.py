@@ -275,13 +275,20 @@ def _grow(grid: NDFGrid, tables, known, conf, reach, params: SynthesisParams, st
 
 
 # -- the accelerated search's pieces --------------------------------------------------------
+def _band_sums(a, n: int, bands: int, axis: int):
+    """Sums of ``a`` over ``bands`` equal runs of its ``n`` entries along ``axis``."""
+    return np.add.reduceat(a, np.linspace(0, n, bands + 1).astype(int)[:-1], axis=axis)
+
+
+def _unit_descriptors(pooled) -> np.ndarray:
+    """(T, ...) pooled values flattened per texel and scaled to unit L2 norm, float32."""
+    pooled = pooled.reshape(len(pooled), -1)
+    return (pooled / np.maximum(np.linalg.norm(pooled, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
 def ndf_descriptors(grid: NDFGrid, g, bands: int = 4, sectors: int = 8) -> np.ndarray:
     """NDF shape features subsampled to bands × sectors (= 32) block means, unit L2."""
-    rb = np.linspace(0, grid.n_theta, bands + 1).astype(int)[:-1]
-    pb = np.linspace(0, grid.n_phi, sectors + 1).astype(int)[:-1]
-    pooled = np.add.reduceat(np.add.reduceat(g, rb, axis=1), pb, axis=2).reshape(len(g), -1)
-    norm = np.linalg.norm(pooled, axis=1, keepdims=True)
-    return (pooled / np.maximum(norm, 1e-12)).astype(np.float32)
+    return _unit_descriptors(_band_sums(_band_sums(g, grid.n_theta, bands, 1), grid.n_phi, sectors, 2))
 
 
 def _chunks(n, size):
@@ -561,10 +568,7 @@ def _rotation_invariant_descriptors(grid, g, bands: int = 8, harmonics: int = 4)
     """|φ-spectrum| of the shape features, harmonics 0..3 pooled over 8 θ bands: 32 values
     that a rotation about n leaves unchanged (a cyclic shift only turns the phases)."""
     spec = np.abs(scipy.fft.rfft(g, axis=-1))[..., :harmonics]
-    rb = np.linspace(0, grid.n_theta, bands + 1).astype(int)[:-1]
-    pooled = np.add.reduceat(spec, rb, axis=1).reshape(len(g), -1)
-    return (pooled / np.maximum(np.linalg.norm(pooled, axis=1, keepdims=True), 1e-12)
-            ).astype(np.float32)
+    return _unit_descriptors(_band_sums(spec, grid.n_theta, bands, 1))
 
 
 def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
