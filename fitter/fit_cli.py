@@ -96,8 +96,9 @@ def _run_chunks(stage: str, capture, manifest, work, n, chunk, fit_one, strict, 
 @dataclass
 class FitResult:
     """What :func:`fit_capture` returns: the saved ``material``, the ``partial`` one of
-    the first pass (before synthesis, not saved), the merged image ``exclusions`` and
-    ``stats`` (``iterations`` of the first pass; ``synthesis``: its statistics)."""
+    the partial fit (before synthesis, not saved), the merged image ``exclusions`` and
+    ``stats`` (``iterations`` of the partial fit; ``synthesis``: its statistics;
+    ``pooled_eta`` with ``pool_eta``)."""
 
     material: Material
     partial: Material
@@ -107,8 +108,8 @@ class FitResult:
 
 def pooled_eta(eta, ok) -> float:
     """One η for a sample of one material: the median of the per-texel η of the fitted
-    texels ``ok``, taken in log(η − 1) (the search's own scale, where the range's ends are
-    equally far from a dielectric's 1.5)."""
+    texels ``ok``, taken in log(η − 1), the scale of the η search
+    (:func:`fitter.partial.eta_candidates`)."""
     e = np.asarray(eta, np.float64)[np.asarray(ok, bool)]
     if e.size == 0:
         raise ValueError("no texel could be fitted, so there is no η to pool")

@@ -575,7 +575,8 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
                 for n, b in bsdfs.items():
                     if isinstance(b, dict):
                         scene_xml(out / "scenes" / f"{shape}_{light}_{_slug(n)}.xml", assets[shape], light, b,
-                                  assets["envmap"], config.resolution, config.spp)
+                                  assets["envmap"], config.resolution,
+                                  config.reference_spp if n == GT else config.spp)
             renders, floor = _render(bsdfs, assets, views, config)
             masks = {s: object_mask(assets[s], config.resolution) for s in {v[0] for v in views}}
             summary["views"], summary["views_noise_floor"] = {}, {}
@@ -748,10 +749,10 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
     if "views" in summary:
         rows = {f"{k}: {n}": v for k, mm in summary["views"].items() for n, v in mm.items()}
         rows.update({f"{k}: noise floor": v for k, v in summary["views_noise_floor"].items()})
-        spp = summary["config"]
+        cfg = summary["config"]
         sections.append(("Novel views (Mitsuba)", rep.html_table(rows, ["psnr", "rel_rmse", "ssim"])
-                         + f"<p>Noise floor: the ground truth rendered like the methods ({spp['spp']} spp, "
-                           f"their seed) against the reference ({spp['reference_spp']} spp, its own seed). "
+                         + f"<p>Noise floor: the ground truth rendered like the methods ({cfg['spp']} spp, "
+                           f"their seed) against the reference ({cfg['reference_spp']} spp, its own seed). "
                            f"Differences between methods well above it are differences of the BSDFs, "
                            f"not of Monte Carlo noise.</p>", figures["views"]))
     nd = ""
