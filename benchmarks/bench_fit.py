@@ -8,16 +8,25 @@ The 800² case is timed on a subset of chunks (``--max-chunks``) and extrapolate
 chunk does the same work, independently of the others.
 
     .venv/bin/python benchmarks/bench_fit.py [--sizes 128 800] [--lights 20 20]
+                                             [--malloc keep|default] [--compare-malloc]
+
+``--malloc keep`` (the default) runs with the heap setting ``fit-material`` uses
+(:func:`fitter.heap.keep_freed_memory`); ``--compare-malloc`` runs both settings, each in
+its own process, and prints their ratio.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import resource
+import subprocess
+import sys
 import time
 import tracemalloc
 
 import numpy as np
 
+from fitter.heap import keep_freed_memory
 from fitter.partial import PartialNDFFit
 from fitter.samples import reference_samples
 from microfacet.procedural import tabulate_material
@@ -46,6 +55,32 @@ def run(size, lights, chunk, max_chunks, n_lobes, ndf):
                 peak_mib=peak / 2**20, samples_s=t_samples)
 
 
+HEADER = (f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>9} "
+          f"{'full fit (s)':>12} {'peak MiB (fit)':>14} {'max RSS MiB':>11}")
+
+
+def _row(r) -> str:
+    return (f"{r['size']:>5}x{r['size']:<4} {r['timed']:>7} {r['lights']:>6} {r['iters']:>5} "
+            f"{r['rate']:>9.1f} {r['eta_total_s']:>12.0f} {r['peak_mib']:>14.0f} {r['rss_mib']:>11.0f}")
+
+
+def compare_malloc(argv) -> None:
+    """Both heap settings, each in a fresh process (mallopt cannot be undone), and the
+    ratio of texels/s and of max RSS, keep / default."""
+    results = {}
+    for mode in ("default", "keep"):
+        out = subprocess.run([sys.executable, __file__, *argv, "--malloc", mode, "--json"],
+                             check=True, capture_output=True, text=True).stdout
+        results[mode] = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    print(f"{'malloc':>8} " + HEADER)
+    for mode, rows in results.items():
+        for r in rows:
+            print(f"{mode:>8} " + _row(r))
+    for d, k in zip(results["default"], results["keep"]):
+        print(f"{d['size']}x{d['size']}: keep / default: texels/s ×{k['rate'] / d['rate']:.2f}, "
+              f"max RSS ×{k['rss_mib'] / d['rss_mib']:.2f}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 800])
@@ -54,15 +89,23 @@ def main():
     ap.add_argument("--max-chunks", type=int, default=2)
     ap.add_argument("--lobes", type=int, default=1)
     ap.add_argument("--ndf", default="ggx", help="ground-truth NDF (satin2 with --lobes 2)")
+    ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
+                    help="heap setting: fit-material's (keep freed memory) or glibc's default")
+    ap.add_argument("--compare-malloc", action="store_true", help="run both heap settings and print the ratio")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    print(f"ground truth {a.ndf}, {a.lobes}-lobe prior, chunks of {a.chunk} texels")
-    print(f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>9} "
-          f"{'full fit (s)':>12} {'peak MiB (fit)':>14} {'max RSS MiB':>11}")
+    if a.compare_malloc:
+        keep = [x for x in sys.argv[1:] if x != "--compare-malloc"]
+        return compare_malloc(keep)
+    if a.malloc == "keep":
+        keep_freed_memory()
+    if not a.json:
+        print(f"ground truth {a.ndf}, {a.lobes}-lobe prior, chunks of {a.chunk} texels, malloc {a.malloc}")
+        print(HEADER)
     for size in a.sizes:
         r = run(size, tuple(a.lights), a.chunk, a.max_chunks, a.lobes, a.ndf)
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print(f"{size:>5}x{size:<4} {r['timed']:>7} {r['lights']:>6} {r['iters']:>5} "
-              f"{r['rate']:>9.1f} {r['eta_total_s']:>12.0f} {r['peak_mib']:>14.0f} {rss:>11.0f}")
+        r["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(json.dumps(r) if a.json else _row(r), flush=True)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ sys.path.insert(0, str(ROOT))
 
 from fitter.roundtrip import (DEFAULT_GT, FIT, RGL_DIR, RoundTripConfig,  # noqa: E402
                               format_table, noise_floor_line, run_roundtrip)
+from fitter.heap import keep_freed_memory  # noqa: E402
 from fitter.roundtrip_cli import DEMO_RIG, DEMO_TEXELS  # noqa: E402
 
 
@@ -32,6 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pool-eta", action="store_true", help="fit one η per sample (fit --pool-eta)")
     ap.add_argument("--only", nargs="*", default=None, help="names to run (default, or RGL file stems)")
     args = ap.parse_args(argv)
+    keep_freed_memory()           # as fit-material does (fitter.heap)
 
     cases = [("default", str(DEFAULT_GT))]
     if RGL_DIR.is_dir():

@@ -79,6 +79,9 @@ def cli():
 
 def main(argv=None):
     """Entry point: a clear one-line error and exit status 2 for bad input files."""
+    from .heap import keep_freed_memory
+
+    keep_freed_memory()       # the fit's large temporaries would page-fault on every iteration
     try:
         cli.main(args=argv, standalone_mode=False)
     except FormatError as e:

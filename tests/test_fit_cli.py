@@ -143,3 +143,19 @@ def test_lobes_option_rejects_what_it_cannot_fit(tmp_path, value, capsys):
         main(["fit", str(tmp_path), "-o", str(tmp_path / "m"), "--lobes", value])
     assert e.value.code == 2
     assert "expected 'auto' or an integer 1-4" in capsys.readouterr().err
+
+
+def test_fit_material_keeps_freed_memory_on_glibc(monkeypatch):
+    """fitter.heap: on Linux with glibc the heap setting applies (mallopt accepts both
+    parameters), and the fit-material entry point sets it before any command runs."""
+    import platform
+
+    import fitter.heap as heap
+
+    if not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"):
+        pytest.skip("glibc only")
+    assert heap.keep_freed_memory() is True
+    calls = []
+    monkeypatch.setattr(heap, "keep_freed_memory", lambda: calls.append(1) or True)
+    main(["--help"])
+    assert calls == [1]
