@@ -58,6 +58,7 @@ from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
 import numpy as np
+import scipy.sparse as sp
 
 from microfacet import ops
 from microfacet.grid import DEFAULT_GRID, NDFGrid
@@ -400,9 +401,12 @@ def disk_stencil(h, raster: int):
 
 
 @lru_cache(maxsize=4)
-def _bin_disk_stencil(grid: NDFGrid, raster: int):
-    """:func:`disk_stencil` of the grid's bin centres (flat)."""
-    return disk_stencil(grid.centre_directions.reshape(-1, 3), raster)
+def _bin_disk_lookup(grid: NDFGrid, raster: int) -> sp.csr_matrix:
+    """Bilinear lookup of the grid's bin centres on the disk raster, as a sparse
+    (raster², bins) matrix: ``cells @ M`` interpolates every texel's raster at once."""
+    idx, w = disk_stencil(grid.centre_directions.reshape(-1, 3), raster)
+    bins = np.tile(np.arange(grid.size), 4)
+    return sp.csr_matrix((np.concatenate(w), (np.concatenate(idx), bins)), shape=(raster * raster, grid.size))
 
 
 class Splat:
@@ -437,8 +441,7 @@ def fill_on_disk(grid: NDFGrid, splat: Splat, values, weights, raster: int = FIL
     n = cells.shape[0]
     filled = push_pull(cells.reshape(n, raster, raster),
                        np.minimum(cw / FULL_WEIGHT, 1.0).reshape(n, raster, raster)).reshape(n, -1)
-    idx, w = _bin_disk_stencil(grid, raster)
-    return sum(wk[None] * filled[:, ik] for ik, wk in zip(idx, w))
+    return np.asarray(filled @ _bin_disk_lookup(grid, raster))
 
 
 # -- the observed region -------------------------------------------------------------------
