@@ -197,26 +197,33 @@ def _positive_lobe(beta, y_min, alpha_max=None):
     y₀A' are raised to y_min / alpha_max². A peak more than twice as bright as anything
     observed is an extrapolation the data do not support either: y₀ ≥ y_min / √2."""
     alpha_max = ALPHA_MAX if alpha_max is None else alpha_max
-    a = np.stack([np.stack([beta[:, 3], 0.5 * beta[:, 5]], -1),
-                  np.stack([0.5 * beta[:, 5], beta[:, 4]], -1)], -2)      # (N, 2, 2)
-    lam, vec = np.linalg.eigh(a)
+    lam, vec = np.linalg.eigh(_quadratic_form(beta))
     lam = np.maximum(lam, (y_min / alpha_max ** 2)[:, None])
     a = np.einsum("nij,nj,nkj->nik", vec, lam, vec)
-    lin = beta[:, 1:3]
-    centre = -0.5 * np.linalg.solve(a, lin[..., None])[..., 0]       # s₀
-    vertex = np.einsum("ni,nij,nj->n", centre, a, centre)            # c₀ − y₀
+    vertex = _vertex(a, beta)
     y0 = np.maximum(beta[:, 0] - vertex, y_min / np.sqrt(2.0))
     c0 = y0 + vertex
-    return np.column_stack([c0, lin, a[:, 0, 0], a[:, 1, 1], 2.0 * a[:, 0, 1]])
+    return np.column_stack([c0, beta[:, 1:3], a[:, 0, 0], a[:, 1, 1], 2.0 * a[:, 0, 1]])
+
+
+def _quadratic_form(beta):
+    """The (N, 2, 2) matrix y₀A' of the slope-quadratic terms of lobes β (N, 6)."""
+    return np.stack([np.stack([beta[:, 3], 0.5 * beta[:, 5]], -1),
+                     np.stack([0.5 * beta[:, 5], beta[:, 4]], -1)], -2)
+
+
+def _vertex(a, beta):
+    """s₀ᵀ (y₀A') s₀ = c₀ − y₀ of lobes β with quadratic form ``a``, where the centre
+    s₀ = −½ a⁻¹ (β₁, β₂) is the minimum of X·β."""
+    centre = -0.5 * np.linalg.solve(a, beta[:, 1:3, None])[..., 0]
+    return np.einsum("ni,nij,nj->n", centre, a, centre)
 
 
 def lobe_width(beta) -> np.ndarray:
     """GGX width √(α_u α_v) of lobes β (N, 6) made proper by :func:`_positive_lobe`:
     X·β = y₀ (1 + (s − s₀)ᵀ A' (s − s₀)) with A' = diag(1/α²), so α_u α_v = y₀ / √det(y₀A')."""
-    a = np.stack([np.stack([beta[:, 3], 0.5 * beta[:, 5]], -1),
-                  np.stack([0.5 * beta[:, 5], beta[:, 4]], -1)], -2)
-    centre = -0.5 * np.linalg.solve(a, beta[:, 1:3, None])[..., 0]
-    y0 = beta[:, 0] - np.einsum("ni,nij,nj->n", centre, a, centre)
+    a = _quadratic_form(beta)
+    y0 = beta[:, 0] - _vertex(a, beta)
     return np.sqrt(np.maximum(y0, 0.0) / np.sqrt(np.maximum(np.linalg.det(a), 1e-300)))
 
 
@@ -424,10 +431,16 @@ class Splat:
     def __call__(self, values, weights):
         """Weighted means (0 where no weight) and summed weights, both (N, size)."""
         wv = self.w * np.tile(np.ravel(weights), 4)
-        den = np.bincount(self.flat, wv, self.n * self.size)
-        num = np.bincount(self.flat, wv * np.tile(np.ravel(values), 4), self.n * self.size)
-        return (np.where(den > 0, num / np.maximum(den, 1e-300), 0.0).reshape(self.n, self.size),
-                den.reshape(self.n, self.size))
+        den = self._sum(wv)
+        num = self._sum(wv * np.tile(np.ravel(values), 4))
+        return np.where(den > 0, num / np.maximum(den, 1e-300), 0.0), den
+
+    def weights(self, weights):
+        """The summed weights alone (N, size), as :meth:`__call__` returns them."""
+        return self._sum(self.w * np.tile(np.ravel(weights), 4))
+
+    def _sum(self, stencil_values):
+        return np.bincount(self.flat, stencil_values, self.n * self.size).reshape(self.n, self.size)
 
 
 def fill_on_disk(grid: NDFGrid, splat: Splat, values, weights, raster: int = FILL_RASTER):
@@ -648,7 +661,7 @@ class PartialNDFFit:
         feats, cos4 = slope_features(h)
         idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
         splat = Splat((idx, w), g.size)
-        _, wsum = splat(np.zeros(valid.shape), valid.astype(np.float64))
+        wsum = splat.weights(valid.astype(np.float64))
         return _Chunk(s.rho.astype(np.float64), valid, h, cos_d,
                       np.ascontiguousarray(feats.transpose(1, 0, 2)), feats, cos4, splat,
                       SigmaLookup(g, wi, wo), observed_region(g, h, valid, self.raster, self.close),
