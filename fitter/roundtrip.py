@@ -32,8 +32,7 @@ import numpy as np
 from microfacet.capture import CaptureImage, Manifest
 from microfacet.exr import FormatError, write_exr
 from microfacet.material import Material
-from microfacet.radiometry import light_directions, radiance_from_brdf, view_directions
-from microfacet.reference import material_brdf_fn
+from microfacet.reference import material_brdf_fn, radiance_chunks
 
 from . import report as rep
 from .baselines import BASELINES, AnisotropicGGX, WardMaps, fit_baselines_to_capture
@@ -322,14 +321,8 @@ def texel_radiance(manifest: Manifest, brdf_fn, chunk_evals: int = 1 << 20) -> n
     w, h = manifest.sample.texels
     rows, cols = np.divmod(np.arange(w * h), w)
     x = manifest.sample.texel_positions()[rows, cols]
-    wo = view_directions(manifest.camera.position, x)
-    out = np.empty((len(manifest.images), h * w, 3), np.float32)
-    step = max(1, chunk_evals // (w * h))
-    for a in range(0, len(manifest.images), step):
-        ims = manifest.images[a:a + step]
-        wi, d2 = light_directions(np.stack([im.light_position for im in ims]), x)
-        f = brdf_fn(rows, cols, wi, wo)
-        out[a:a + step] = radiance_from_brdf(f, np.stack([im.intensity for im in ims]), wi, d2)
+    out = np.concatenate([rad.astype(np.float32) for _, rad in
+                          radiance_chunks(manifest, x, rows, cols, brdf_fn, chunk_evals)])
     return out.reshape(-1, h, w, 3)
 
 

@@ -23,7 +23,7 @@ from .exr import write_exr
 from .material import Material
 from .radiometry import light_directions, radiance_from_brdf, view_directions
 
-__all__ = ["pixel_rays", "plane_hits", "image_chunks", "material_brdf_fn", "reference_images",
+__all__ = ["pixel_rays", "plane_hits", "radiance_chunks", "image_chunks", "material_brdf_fn", "reference_images",
            "write_reference_capture", "test_manifest"]
 
 
@@ -64,6 +64,21 @@ def material_brdf_fn(material: Material):
     return f
 
 
+def radiance_chunks(manifest: Manifest, x, rows, cols, brdf_fn, chunk_evals: int = 1 << 20):
+    """Radiance (k, P, 3) reflected towards the camera at points ``x`` (P, 3) of the
+    sample plane, which lie in texels (``rows``, ``cols``), under the lights of
+    ``manifest``, ``k`` images at a time so that about ``chunk_evals`` BRDF values are
+    live at once (closed form f L cos θ_i / r², method.md §5.1): yields (images,
+    radiance). ``brdf_fn`` as :func:`material_brdf_fn` returns."""
+    wo = view_directions(manifest.camera.position, x)
+    step = max(1, chunk_evals // max(len(x), 1))
+    for a in range(0, len(manifest.images), step):
+        ims = manifest.images[a:a + step]
+        wi, dist2 = light_directions(np.stack([im.light_position for im in ims]), x)
+        yield ims, radiance_from_brdf(brdf_fn(rows, cols, wi, wo), np.stack([im.intensity for im in ims]),
+                                      wi, dist2)
+
+
 def image_chunks(manifest: Manifest, brdf_fn, chunk_pixels: int = 1 << 20):
     """Pixel values (k, Hpx, Wpx, 3) of the images of ``manifest``, ``k`` at a time so that
     about ``chunk_pixels`` BRDF evaluations are live at once: yields (images, values).
@@ -71,16 +86,9 @@ def image_chunks(manifest: Manifest, brdf_fn, chunk_pixels: int = 1 << 20):
     :func:`material_brdf_fn` returns."""
     cam = manifest.camera
     pix, x, rows, cols = plane_hits(manifest)
-    wo = view_directions(cam.position, x)
-    step = max(1, chunk_pixels // max(len(pix), 1))
-    for a in range(0, len(manifest.images), step):
-        ims = manifest.images[a:a + step]
-        lights = np.stack([im.light_position for im in ims])
-        intensity = np.stack([im.intensity for im in ims])
-        expo = np.array([im.exposure_s for im in ims])
-        wi, dist2 = light_directions(lights, x)
+    for ims, rad in radiance_chunks(manifest, x, rows, cols, brdf_fn, chunk_pixels):
         out = np.zeros((len(ims), cam.height * cam.width, 3), np.float32)
-        out[:, pix] = radiance_from_brdf(brdf_fn(rows, cols, wi, wo), intensity, wi, dist2) * expo[:, None, None]
+        out[:, pix] = rad * np.array([im.exposure_s for im in ims])[:, None, None]
         yield ims, out.reshape(len(ims), cam.height, cam.width, 3)
 
 
