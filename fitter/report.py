@@ -199,8 +199,8 @@ def brdf_slices_figure(path, slices: dict, view_theta: float, title: str) -> Pat
             if n != "theta_i_deg":
                 a.plot(curves["theta_i_deg"], v, label=n)
         a.set(xlabel="θ_i (deg; < 0: mirror side)", title=f"plane of incidence, θ_o = {t}°")
-    ref = np.concatenate([np.asarray(next(iter(slices["mirror"].values())))]
-                         + [np.asarray(c[n]) for c in planes.values() for n in list(c)[1:2]])
+    first = next(iter(slices["mirror"]))         # the reference method (the ground truth)
+    ref = np.concatenate([slices["mirror"][first]] + [c[first] for c in planes.values()])
     lo = max(ref[ref > 0].min() / 20.0, 1e-30) if np.any(ref > 0) else None
     for a in ax:
         a.set_yscale("log")
