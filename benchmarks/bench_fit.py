@@ -9,10 +9,16 @@ chunk does the same work, independently of the others.
 
     .venv/bin/python benchmarks/bench_fit.py [--sizes 128 800] [--lights 20 20]
                                              [--malloc keep|default] [--compare-malloc]
+                                             [--compare-jobs N [--jobs-size 64]]
 
 ``--malloc keep`` (the default) runs with the heap setting ``fit-material`` uses
 (:func:`fitter.heap.keep_freed_memory`); ``--compare-malloc`` runs both settings, each in
 its own process, and prints their ratio.
+
+``--compare-jobs N`` times ``fit-material fit`` itself (:func:`fitter.fit_cli.fit_capture`,
+partial fit only) on an ideal capture folder written for it (``--jobs-size``² texels,
+``--lights``, closed form), with 1 and with N worker processes on the same chunks, and
+prints the speed-up; the materials must be identical.
 """
 from __future__ import annotations
 
@@ -21,16 +27,19 @@ import json
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
+from fitter.fit_cli import fit_capture
 from fitter.heap import keep_freed_memory
 from fitter.partial import PartialNDFFit
 from fitter.samples import reference_samples
 from microfacet.procedural import tabulate_material
-from microfacet.reference import test_manifest
+from microfacet.reference import test_manifest, write_reference_capture
 
 
 def run(size, lights, chunk, max_chunks, n_lobes, ndf):
@@ -81,6 +90,33 @@ def compare_malloc(argv) -> None:
               f"max RSS ×{k['rss_mib'] / d['rss_mib']:.2f}")
 
 
+def compare_jobs(size, lights, chunk, jobs, n_lobes, ndf) -> None:
+    """``fit_capture`` with 1 and with ``jobs`` worker processes on one capture folder."""
+    keep_freed_memory()
+    mat = tabulate_material(ndf, 0.15, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2,
+                            albedo=(0.4, 0.3, 0.2), texels=(size, size), pattern="concentric")
+    n = size * size
+    print(f"fit-material fit, partial fit only: {size}x{size} texels, {lights[0] * lights[1]} lights, "
+          f"{-(-n // chunk)} chunks of {chunk} texels, ground truth {ndf}, {n_lobes}-lobe prior")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        capture = write_reference_capture(Path(tmp) / "capture", test_manifest(texels=(size, size),
+                                          lights=lights), mat)
+        print(f"(capture written in {time.perf_counter() - t0:.0f} s)")
+        print(f"{'jobs':>5} {'wall s':>8} {'texels/s':>9} {'speed-up':>8}")
+        walls, mats = {}, {}
+        for j in (1, jobs):
+            t0 = time.perf_counter()
+            mats[j] = fit_capture(capture, Path(tmp) / f"m{j}", chunk=chunk, lobes=n_lobes, jobs=j,
+                                  synthesis=False, progress=False).material
+            walls[j] = time.perf_counter() - t0
+            print(f"{j:>5} {walls[j]:>8.1f} {n / walls[j]:>9.1f} {walls[1] / walls[j]:>8.2f}", flush=True)
+    same = all(np.array_equal(getattr(mats[1], k), getattr(mats[jobs], k)) for k in ("ndf", "ks", "eta", "albedo"))
+    print(f"identical materials: {'yes' if same else 'NO'}; max RSS of one worker "
+          f"{resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.0f} MiB, of this process "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 800])
@@ -92,8 +128,13 @@ def main():
     ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
                     help="heap setting: fit-material's (keep freed memory) or glibc's default")
     ap.add_argument("--compare-malloc", action="store_true", help="run both heap settings and print the ratio")
+    ap.add_argument("--compare-jobs", type=int, default=None, metavar="N",
+                    help="time fit-material fit with 1 and N worker processes")
+    ap.add_argument("--jobs-size", type=int, default=64, help="texels per side for --compare-jobs")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.compare_jobs:
+        return compare_jobs(a.jobs_size, tuple(a.lights), a.chunk, a.compare_jobs, a.lobes, a.ndf)
     if a.compare_malloc:
         keep = [x for x in sys.argv[1:] if x != "--compare-malloc"]
         return compare_malloc(keep)

@@ -17,12 +17,18 @@ Resumable: each chunk's result is a checkpoint file in the work folder (``--work
 default ``.<MATERIAL>.work`` beside the output); a rerun with the same capture and
 options skips finished chunks. The work folder is removed after a successful run unless
 ``--keep-work``.
+
+Parallel: ``--jobs N`` fits N chunks at once, each in a worker process (spawned, BLAS
+limited to one thread each), which write the same checkpoints; memory grows with N.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing as mp
+import os
 import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +40,7 @@ from microfacet.exr import write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import Material
 
+from . import heap
 from .cli import lobes_option
 from .partial import PartialNDFFit, refit
 from .samples import extract_samples, merge_exclusions, summarize_exclusions
@@ -63,27 +70,94 @@ def _prepare_work(work: Path, key: str, restart: bool) -> None:
         meta.write_text(json.dumps({"key": key}) + "\n")
 
 
-def _run_chunks(stage: str, capture, manifest, work, n, chunk, fit_one, strict, progress=True):
-    """Run ``fit_one(samples, sel)`` over chunks of texels with checkpoints; returns the
-    concatenated arrays and the merged exclusion report."""
+@dataclass(frozen=True)
+class _Chunk:
+    """One chunk of texels of a stage, with everything a worker process needs to fit it
+    and write its checkpoint (so it pickles: no closures)."""
+
+    stage: str
+    capture: Path
+    manifest: Manifest
+    texels: slice
+    checkpoint: Path
+    grid: NDFGrid
+    options: dict                        # PartialNDFFit / refit keyword arguments
+    strict: bool
+    completed: np.ndarray | None = None  # refit: the chunk's completed tables
+
+
+def _fit_chunk(c: _Chunk) -> Path:
+    """Samples, fit (partial, or refit of ``c.completed``) and checkpoint of one chunk."""
+    samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
+    fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
+           else refit(samples, c.completed, c.grid, **c.options))
+    write_npz_atomic(c.checkpoint, tables=fit.tables_, observed=fit.observed_, ks=fit.ks_,
+                     eta=fit.eta_, albedo=fit.albedo_, ok=fit.ok_, history=fit.history_,
+                     exclusions=np.array(json.dumps(samples.exclusions)))
+    return c.checkpoint
+
+
+_THREAD_LIMIT = None     # a worker's BLAS limit, held for the worker's lifetime
+
+
+def _worker_init(keep_heap: bool) -> None:
+    """A worker fits one chunk at a time on one core: its BLAS calls stay single-threaded
+    (``jobs`` workers already use ``jobs`` cores), and it keeps freed memory as its parent
+    does (fitter.heap)."""
+    global _THREAD_LIMIT
+    from threadpoolctl import threadpool_limits
+    _THREAD_LIMIT = threadpool_limits(limits=1)
+    if keep_heap:
+        heap.keep_freed_memory()
+
+
+def cpu_count() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                   # not on Linux
+        return os.cpu_count() or 1
+
+
+def _fit_chunks(chunks: list[_Chunk], jobs: int, bar) -> None:
+    """Fit ``chunks`` in this process (``jobs`` 1) or in ``jobs`` worker processes; on an
+    error the chunks not started are cancelled and the error is raised here."""
+    if jobs <= 1 or len(chunks) <= 1:
+        for c in chunks:
+            _fit_chunk(c)
+            bar.update()
+        return
+    # spawn, not fork: the parent may hold BLAS or LLVM threads, which a fork would copy mid-state
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)), mp_context=mp.get_context("spawn"),
+                               initializer=_worker_init, initargs=(heap.is_kept(),))
+    try:
+        for done in as_completed([pool.submit(_fit_chunk, c) for c in chunks]):
+            done.result()
+            bar.update()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict, jobs=1,
+                progress=True, completed=None):
+    """Fit every chunk of texels of ``stage`` that has no checkpoint yet (``jobs`` at a
+    time), then return the concatenated arrays of all chunks and the merged exclusion
+    report. A checkpoint is named by its texel range, so one written with another
+    ``chunk`` is never mistaken for this one's."""
     from tqdm import tqdm
+    chunks = [_Chunk(stage, capture, manifest, slice(a, min(a + chunk, n)),
+                     work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, options, strict,
+                     None if completed is None else completed[a:a + chunk])
+              for a in range(0, n, chunk)]
+    todo = [c for c in chunks if not c.checkpoint.is_file()]
+    with tqdm(total=len(chunks), initial=len(chunks) - len(todo), unit="chunk", disable=not progress,
+              desc=f"{stage} ({len(chunks)} chunks of ≤{chunk} texels, {max(1, min(jobs, len(todo)))} "
+                   f"at a time)") as bar:
+        _fit_chunks(todo, jobs, bar)
     parts, exclusions = [], {}
-    starts = list(range(0, n, chunk))
-    for a in tqdm(starts, desc=f"{stage} ({len(starts)} chunks of ≤{chunk} texels)", unit="chunk",
-                  disable=not progress):
-        sel = slice(a, min(a + chunk, n))
-        ck = work / f"{stage}_{a:09d}.npz"
-        if ck.is_file():
-            with np.load(ck, allow_pickle=False) as z:
-                part = {k: z[k] for k in z.files}
-        else:
-            samples = extract_samples(capture, manifest, texels=sel, strict=strict)
-            fit = fit_one(samples, sel)
-            part = {"tables": fit.tables_, "observed": fit.observed_, "ks": fit.ks_,
-                    "eta": fit.eta_, "albedo": fit.albedo_, "ok": fit.ok_,
-                    "history": fit.history_,
-                    "exclusions": np.array(json.dumps(samples.exclusions))}
-            write_npz_atomic(ck, **part)
+    for c in chunks:
+        with np.load(c.checkpoint, allow_pickle=False) as z:
+            part = {k: z[k] for k in z.files}
         exclusions = merge_exclusions(exclusions, json.loads(str(part["exclusions"])))
         parts.append(part)
     out = {k: np.concatenate([p[k] for p in parts]) for k in _ARRAYS if k != "history"}
@@ -130,12 +204,20 @@ def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=Non
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
                 pool_eta: bool = False, synthesis: bool = True, strict: bool = False,
-                restart: bool = False, keep_work: bool = False, progress: bool = True) -> FitResult:
+                restart: bool = False, keep_work: bool = False, jobs: int = 1,
+                progress: bool = True) -> FitResult:
     """The pipeline of the module docstring on the capture folder ``capture``; writes the
     material folder ``out`` (checkpoints in ``work``, default ``.OUT.work`` beside it).
-    ``eta`` fixes η; ``pool_eta`` fixes it to :func:`pooled_eta` of a first per-texel pass."""
+    ``eta`` fixes η; ``pool_eta`` fixes it to :func:`pooled_eta` of a first per-texel pass.
+    ``jobs`` chunks are fitted at once, each in its own process (−1: one per core). The
+    chunks are the same whatever ``jobs`` is, and so is the result (the fit's stopping
+    test is per chunk, so ``chunk`` itself moves results within ``tol``)."""
     if pool_eta and eta is not None:
         raise ValueError("give either a fixed eta or pool_eta, not both")
+    if jobs == -1:
+        jobs = cpu_count()
+    if jobs < 1:
+        raise ValueError(f"jobs must be ≥ 1 or −1 (one per core), got {jobs}")
     capture, out = Path(capture), Path(out)
     manifest = Manifest.load(capture)
     w, h = manifest.sample.texels
@@ -146,14 +228,15 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
     _prepare_work(work, _work_key(capture, manifest, options), restart)
     kw = dict(n_iter=iterations, tol=tol, n_lobes=lobes, eta=eta, chunk=chunk)
 
-    def run(stage, fit_one):
-        return _run_chunks(stage, capture, manifest, work, n, chunk, fit_one, strict, progress)
+    def run(stage, completed=None):
+        return _run_chunks(stage, capture, manifest, work, n, chunk, grid, dict(kw), strict, jobs,
+                           progress, completed)
 
     stats = {}
     if pool_eta:
-        search, _ = run("eta-search", lambda s, sel: PartialNDFFit(grid, **kw).fit(s))
+        search, _ = run("eta-search")
         kw["eta"] = options["pooled_eta"] = stats["pooled_eta"] = pooled_eta(search["eta"], search["ok"])
-    first, exclusions = run("fit", lambda s, sel: PartialNDFFit(grid, **kw).fit(s))
+    first, exclusions = run("fit")
     stats["iterations"] = len(first["history"])
     partial = _material(grid, first, w, h, provenance={"stage": "partial", "capture": str(capture)})
     res, synthesized, confidence, stages = first, None, None, ["partial fit"]
@@ -165,7 +248,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
         synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
         confidence = result.confidence
         stats["synthesis"] = result.stats
-        res, _ = run("refit", lambda s, sel: refit(s, completed[sel], grid, **kw))
+        res, _ = run("refit", completed)
         stages += ["synthesis", "refit"]
     mat = _material(grid, res, w, h, synthesized, confidence, {
         "source": "fit-material fit", "capture": str(capture), "stages": stages,
@@ -203,14 +286,20 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
 @click.option("--strict", is_flag=True, help="fail on any missing or corrupt image instead of excluding it")
 @click.option("--restart", is_flag=True, help="ignore existing checkpoints")
 @click.option("--keep-work", is_flag=True, help="keep the checkpoint folder after success")
+@click.option("-j", "--jobs", type=click.IntRange(min=-1), default=1, show_default=True,
+              help="chunks fitted at once, each in its own process (-1: one per core; "
+                   "memory × jobs; see --chunk for how many chunks there are)")
 def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_shape, no_synthesis,
-        strict, restart, keep_work):
+        strict, restart, keep_work, jobs):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
     if pool_eta and eta is not None:
         raise click.UsageError("--eta and --pool-eta exclude each other")
+    if jobs == 0:
+        raise click.BadParameter("expected a number of processes ≥ 1, or -1 for one per core",
+                                 param_hint="--jobs")
     r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
                     eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
-                    strict=strict, restart=restart, keep_work=keep_work)
+                    strict=strict, restart=restart, keep_work=keep_work, jobs=jobs)
     for line in summarize_exclusions(r.exclusions):
         click.echo(f"warning: {line}", err=True)
     mat = r.material

@@ -6,7 +6,9 @@ each block above its mmap threshold freshly from the kernel and unmaps it on fre
 so every iteration page-faults its memory in again. In ``benchmarks/bench_fit.py``
 (2048 texels × 400 lights) that was a third of the fit's time, spent as system time.
 Raising the mmap threshold and never trimming the heap keeps those blocks for reuse:
-63.6 instead of 46.8 texels/s, for about 5 % more peak resident memory.
+65.7 instead of 46.8 texels/s, for about 5 % more peak resident memory. The setting
+belongs to one process: :mod:`fitter.fit_cli`'s worker processes (``--jobs``) repeat it
+where their parent has it (:func:`is_kept`).
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import sys
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3   # glibc's mallopt parameters (malloc.h)
 #: Blocks up to this size come from the heap, not from a fresh mapping.
 MMAP_THRESHOLD = 1 << 30
+_kept = False
 
 
 def keep_freed_memory() -> bool:
@@ -30,4 +33,11 @@ def keep_freed_memory() -> bool:
     except (OSError, AttributeError):          # musl and others have no mallopt
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+    global _kept
+    _kept = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+    return _kept
+
+
+def is_kept() -> bool:
+    """Whether :func:`keep_freed_memory` has been applied in this process."""
+    return _kept

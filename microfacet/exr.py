@@ -19,6 +19,9 @@ class FormatError(ValueError):
         self.path = Path(path)
         self.problem = problem
 
+    def __reduce__(self):          # picklable as raised: from a worker process to its parent
+        return type(self), (self.path, self.problem)
+
 
 def read_format_json(path, format_name: str, version: int | None, what: str,
                      missing: str = "file is missing") -> dict:

@@ -93,6 +93,48 @@ def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):
         main(args + ["--iterations", "5"])
 
 
+def test_checkpoints_of_another_chunk_size_are_not_reused(capture, tmp_path, capsys):
+    """Checkpoints are named by texel range: a rerun with another --chunk refits what
+    does not match instead of stitching chunks of the wrong size together."""
+    folder, _ = capture
+    work = tmp_path / "work"
+    base = ["fit", str(folder), "--no-synthesis", "--work", str(work), "--keep-work"]
+    assert _run(base + ["-o", str(tmp_path / "a"), "--chunk", "4"], capsys)[0] == 0
+    assert _run(base + ["-o", str(tmp_path / "b"), "--chunk", "6"], capsys)[0] == 0
+    assert len(list(work.glob("fit_*.npz"))) == 3 + 2
+    assert _run(["fit", str(folder), "--no-synthesis", "-o", str(tmp_path / "c"), "--chunk", "6"],
+                capsys)[0] == 0                                  # fresh
+    np.testing.assert_array_equal(Material.load(tmp_path / "b").ndf, Material.load(tmp_path / "c").ndf)
+
+
+def test_fit_in_worker_processes_is_the_same_fit(capture, tmp_path, capsys):
+    """--jobs 2 fits two chunks at once in worker processes, partial fit and refit, and
+    gives the same material as one process with the same chunks; an error in a worker (a
+    missing image with --strict) is reported as in one process."""
+    folder, _ = capture
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert _run(["fit", str(folder), "-o", str(one), "--chunk", "6"], capsys)[0] == 0
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(two), "--chunk", "6", "-j", "2", "--work",
+                            str(tmp_path / "work"), "--keep-work"], capsys)
+    assert code == 0 and "refit" in stdout
+    assert len(list((tmp_path / "work").glob("fit_*.npz"))) == 2
+    assert len(list((tmp_path / "work").glob("refit_*.npz"))) == 2
+    a, b = Material.load(one), Material.load(two)
+    for name in ("ndf", "ks", "eta", "albedo", "observed", "synthesized"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
+
+    broken = tmp_path / "cap"
+    shutil.copytree(folder, broken)
+    missing = Manifest.load(broken).images[5].file
+    (broken / missing).unlink()
+    code, _, err = _run(["fit", str(broken), "-o", str(tmp_path / "m"), "--strict", "-j", "2",
+                         "--chunk", "6", "--no-synthesis"], capsys)
+    assert code == 2 and "error:" in err and missing in err
+    assert not (tmp_path / "m").exists()
+    code, _, err = _run(["fit", str(folder), "-o", str(tmp_path / "m"), "-j", "0"], capsys)
+    assert code == 2 and "--jobs" in err
+
+
 def test_synthesis_hook_and_refit(capture, tmp_path, capsys, monkeypatch):
     """With a synthesis module, its completed tables are refitted (method.md §5.5) and
     its masks and confidence are stored."""
