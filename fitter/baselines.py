@@ -51,7 +51,7 @@ WARD_FORMAT = "ward-parameter-maps"
 
 
 def _unit(v):
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    return v / np.maximum(np.sqrt(np.einsum("...i,...i->...", v, v)), 1e-12)[..., None]
 
 
 def half_vectors(wi, wo):
@@ -73,8 +73,7 @@ def ward_lobe(wi, wo, alpha_u, alpha_v, angle):
 
 def ggx_lobe(wi, wo, alpha_u, alpha_v, angle, eta):
     """F̂ D_GGX / (4 σ(i) σ(o)) of method.md §2 with an anisotropic GGX NDF turned by
-    ``angle`` about n; (Q, N)."""
-    wo = np.broadcast_to(wo, wi.shape)
+    ``angle`` about n; (Q, N). ``wo`` (N, 3) or (Q, N, 3): σ(o) is computed at its shape."""
     h = half_vectors(wi, wo)
     d = analytic.ggx(rotate_z(h, -angle), alpha_u, alpha_v)
 
