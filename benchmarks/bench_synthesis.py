@@ -9,6 +9,12 @@ were resident) is its own. Prints a table and the growth exponent of the wall ti
 between successive sizes (log t₂/t₁ / log N₂/N₁; N log N doubling N gives ≈ 1.0–1.1).
 
     .venv/bin/python benchmarks/bench_synthesis.py 128 256 512 800 [--workdir DIR]
+                                                   [--dictionary K]
+
+``--dictionary K`` also compresses each completed result into K canonical NDFs
+(:func:`fitter.synthesis.to_dictionary`, what ``fit-material fit --dictionary K`` writes)
+and prints its time, its relative error against the completed tables and the size of
+the tables, dense against compressed.
 """
 from __future__ import annotations
 
@@ -27,10 +33,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def run_one(width: int, folder: Path) -> dict:
+def run_one(width: int, folder: Path, atoms: int = 0) -> dict:
     import numpy as np
 
-    from fitter.synthesis import synthesize
+    from fitter.synthesis import dictionary_error, synthesize, to_dictionary
     from fitter.synthesis_testdata import default_manifest, partial_capture, relative_l2
     from microfacet.grid import DEFAULT_GRID as G
     from microfacet.procedural import tabulate_material
@@ -62,7 +68,14 @@ def run_one(width: int, folder: Path) -> dict:
     truth = mat.texel_ndfs(rows, cols).astype(np.float32) * scale[:, None, None]
     err = relative_l2(np.asarray(res.tables[idx]), truth, ~np.asarray(observed[idx]))
     s = res.stats
-    return {"width": width, "texels": n, "wall_s": wall, "generate_s": t_gen,
+    extra = {}
+    if atoms:
+        t2 = time.perf_counter()
+        canonical, index, rotation = to_dictionary(G, res.tables, n_atoms=atoms)
+        extra = {"atoms": len(canonical), "dictionary_s": time.perf_counter() - t2,
+                 "dictionary_error": dictionary_error(G, res.tables, canonical, index, rotation),
+                 "dense_mb": n * G.size * 4 / 2**20, "dictionary_mb": canonical.nbytes / 2**20}
+    return {**extra,"width": width, "texels": n, "wall_s": wall, "generate_s": t_gen,
             "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
             "error_unobserved": err, "clusters": s.get("clusters"),
             "distance_evaluations": s["distance_evaluations"],
@@ -76,17 +89,19 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("widths", nargs="*", type=int, default=[128, 256])
     ap.add_argument("--workdir", default=None)
+    ap.add_argument("--dictionary", type=int, default=0, metavar="K",
+                    help="also time the compression into K canonical NDFs")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     base = Path(args.workdir or tempfile.mkdtemp(prefix="bench_synthesis_"))
     if args.child is not None:
-        print(json.dumps(run_one(args.child, base / f"w{args.child}")))
+        print(json.dumps(run_one(args.child, base / f"w{args.child}", args.dictionary)))
         return
     rows = []
     try:
         for w in args.widths:
-            p = subprocess.run([sys.executable, __file__, "--child", str(w), "--workdir", str(base)],
-                               capture_output=True, text=True)
+            p = subprocess.run([sys.executable, __file__, "--child", str(w), "--workdir", str(base),
+                                "--dictionary", str(args.dictionary)], capture_output=True, text=True)
             if p.returncode != 0:
                 print(p.stderr[-3000:], file=sys.stderr)
                 break
@@ -110,6 +125,12 @@ def main():
               f"{r['brute_equivalent'] / r['distance_evaluations']:>10.3g} "
               f"{r['error_unobserved']:>9.3f} {r['complete']:>8.2f} "
               f"{r['t_cluster']:>7.1f}/{r['t_reps']:.1f}/{r['t_texels']:.1f}")
+
+    if args.dictionary:
+        print(f"\n{'texels':>10} {'atoms':>6} {'dict s':>7} {'rel. error':>10} {'dense MB':>9} {'dict MB':>8}")
+        for r in rows:
+            print(f"{r['width']:>5}²{r['texels']:>5} {r['atoms']:>6} {r['dictionary_s']:>7.1f} "
+                  f"{r['dictionary_error']:>10.3f} {r['dense_mb']:>9.0f} {r['dictionary_mb']:>8.1f}")
 
 
 if __name__ == "__main__":

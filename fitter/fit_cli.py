@@ -154,14 +154,30 @@ def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict,
               desc=f"{stage} ({len(chunks)} chunks of ≤{chunk} texels, {max(1, min(jobs, len(todo)))} "
                    f"at a time)") as bar:
         _fit_chunks(todo, jobs, bar)
-    parts, exclusions = [], {}
+    return _gather(stage, chunks, work, n)
+
+
+#: Per-texel arrays of a stage's result that are gathered into .npy memory maps in the
+#: work folder (T × 3072 values each: 7.9 GB of tables at the paper's 800² texels).
+_MAPPED = ("tables", "observed")
+
+
+def _gather(stage, chunks, work, n):
+    """The stage's result from its checkpoints, chunk by chunk: tables and masks as
+    memory maps in ``work``, the rest in memory; and the merged exclusion report."""
+    out, small, hist, exclusions = {}, {k: [] for k in _ARRAYS if k not in _MAPPED + ("history",)}, [], {}
     for c in chunks:
         with np.load(c.checkpoint, allow_pickle=False) as z:
-            part = {k: z[k] for k in z.files}
-        exclusions = merge_exclusions(exclusions, json.loads(str(part["exclusions"])))
-        parts.append(part)
-    out = {k: np.concatenate([p[k] for p in parts]) for k in _ARRAYS if k != "history"}
-    hist = [p["history"] for p in parts]
+            for k in _MAPPED:
+                if k not in out:
+                    out[k] = np.lib.format.open_memmap(work / f"{stage}.{k}.npy", mode="w+",
+                                                       dtype=z[k].dtype, shape=(n,) + z[k].shape[1:])
+                out[k][c.texels] = z[k]
+            for k in small:
+                small[k].append(z[k])
+            hist.append(z["history"])
+            exclusions = merge_exclusions(exclusions, json.loads(str(z["exclusions"])))
+    out.update({k: np.concatenate(v) for k, v in small.items()})
     m = max(len(h) for h in hist)
     out["history"] = np.mean([np.pad(h, (0, m - len(h))) for h in hist], axis=0)
     return out, exclusions
@@ -190,28 +206,55 @@ def pooled_eta(eta, ok) -> float:
     return float(1.0 + np.exp(np.median(np.log(np.maximum(e - 1.0, 1e-9)))))
 
 
+def _texel_maps(res, w, h) -> dict:
+    """k_s, η and albedo of a stage's result as the material's (H, W) maps."""
+    return dict(ks=np.maximum(res["ks"], 0.0).reshape(h, w, 3), eta=np.maximum(res["eta"], 1.0).reshape(h, w),
+                albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3))
+
+
 def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=None) -> Material:
-    n = w * h
+    """One table per texel (index = texel number, rotation 0), with its masks."""
     return Material(
-        grid=grid, ndf=res["tables"], ndf_index=np.arange(n).reshape(h, w), rotation=0.0,
-        ks=np.maximum(res["ks"], 0.0).reshape(h, w, 3), eta=np.maximum(res["eta"], 1.0).reshape(h, w),
-        albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3), observed=res["observed"].astype(bool),
-        synthesized=synthesized,
+        grid=grid, ndf=res["tables"], ndf_index=np.arange(w * h).reshape(h, w), rotation=0.0,
+        **_texel_maps(res, w, h), observed=np.asarray(res["observed"], bool), synthesized=synthesized,
         confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w),
         provenance=provenance or {})
+
+
+def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=None,
+                         progress=True, chunk: int = 8192) -> Material:
+    """``atoms`` canonical NDFs with a per-texel index and rotation (method.md §6's
+    compact output; :func:`fitter.synthesis.to_dictionary`). The per-bin masks do not
+    survive the compression; each texel's coverage (fraction of bins observed) does,
+    and the dictionary's relative error against the tables goes to the provenance."""
+    from .synthesis import dictionary_error, to_dictionary
+
+    n = w * h
+    canonical, index, rotation = to_dictionary(grid, res["tables"], n_atoms=atoms, progress=progress)
+    observed = res["observed"]
+    coverage = np.concatenate([np.asarray(observed[a:a + chunk]).reshape(-1, grid.size).mean(1)
+                               for a in range(0, n, chunk)])
+    err = dictionary_error(grid, res["tables"], canonical, index, rotation)
+    return Material(
+        grid=grid, ndf=canonical, ndf_index=index.reshape(h, w), rotation=rotation.reshape(h, w),
+        **_texel_maps(res, w, h), coverage=coverage.reshape(h, w),
+        confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w),
+        provenance={**(provenance or {}), "dictionary": {"atoms": len(canonical), "relative_error": err}})
 
 
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
                 pool_eta: bool = False, synthesis: bool = True, strict: bool = False,
                 restart: bool = False, keep_work: bool = False, jobs: int = 1,
-                progress: bool = True) -> FitResult:
+                dictionary: int | None = None, progress: bool = True) -> FitResult:
     """The pipeline of the module docstring on the capture folder ``capture``; writes the
     material folder ``out`` (checkpoints in ``work``, default ``.OUT.work`` beside it).
     ``eta`` fixes η; ``pool_eta`` fixes it to :func:`pooled_eta` of a first per-texel pass.
     ``jobs`` chunks are fitted at once, each in its own process (−1: one per core). The
     chunks are the same whatever ``jobs`` is, and so is the result (the fit's stopping
-    test is per chunk, so ``chunk`` itself moves results within ``tol``)."""
+    test is per chunk, so ``chunk`` itself moves results within ``tol``). ``dictionary``:
+    write that many canonical NDFs with a per-texel index and rotation instead of one
+    table per texel (:func:`_dictionary_material`)."""
     if pool_eta and eta is not None:
         raise ValueError("give either a fixed eta or pool_eta, not both")
     if jobs == -1:
@@ -243,20 +286,25 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
     if synthesis:
         from .synthesis import synthesize
 
-        result = synthesize(grid, first["tables"], first["observed"], progress=progress)
+        result = synthesize(grid, first["tables"], first["observed"], progress=progress,
+                            workdir=work / "synthesis")          # memory maps; resumable
         completed = np.asarray(result.tables, np.float32).reshape(n, *grid.shape)
         synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
         confidence = result.confidence
         stats["synthesis"] = result.stats
         res, _ = run("refit", completed)
         stages += ["synthesis", "refit"]
-    mat = _material(grid, res, w, h, synthesized, confidence, {
+    provenance = {
         "source": "fit-material fit", "capture": str(capture), "stages": stages,
         "options": options, "fallback": None if synthesis else FALLBACK,
         "iterations": len(res["history"]),
         "history": [float(x) for x in res["history"]],
         "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
-        "exclusions": summarize_exclusions(exclusions)})
+        "exclusions": summarize_exclusions(exclusions)}
+    if dictionary:
+        mat = _dictionary_material(grid, res, w, h, dictionary, confidence, provenance, progress)
+    else:
+        mat = _material(grid, res, w, h, synthesized, confidence, provenance)
     mat.save(out)
     if not keep_work:
         shutil.rmtree(work, ignore_errors=True)
@@ -286,11 +334,14 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
 @click.option("--strict", is_flag=True, help="fail on any missing or corrupt image instead of excluding it")
 @click.option("--restart", is_flag=True, help="ignore existing checkpoints")
 @click.option("--keep-work", is_flag=True, help="keep the checkpoint folder after success")
+@click.option("--dictionary", "atoms", type=click.IntRange(min=1), default=None, metavar="K",
+              help="write K canonical NDFs with a per-texel index and rotation instead of one "
+                   "table per texel (for large samples: 7.9 GB of tables at 800² texels)")
 @click.option("-j", "--jobs", type=click.IntRange(min=-1), default=1, show_default=True,
               help="chunks fitted at once, each in its own process (-1: one per core; "
                    "memory × jobs; see --chunk for how many chunks there are)")
 def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_shape, no_synthesis,
-        strict, restart, keep_work, jobs):
+        strict, restart, keep_work, atoms, jobs):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
     if pool_eta and eta is not None:
         raise click.UsageError("--eta and --pool-eta exclude each other")
@@ -299,9 +350,12 @@ def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_s
                                  param_hint="--jobs")
     r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
                     eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
-                    strict=strict, restart=restart, keep_work=keep_work, jobs=jobs)
+                    strict=strict, restart=restart, keep_work=keep_work, jobs=jobs, dictionary=atoms)
     for line in summarize_exclusions(r.exclusions):
         click.echo(f"warning: {line}", err=True)
     mat = r.material
     click.echo(f"wrote {out}: {mat.width}x{mat.height} texels, mean coverage {mat.coverage.mean():.1%}, "
                f"{mat.provenance['iterations']} iterations, {' + '.join(mat.provenance['stages'])}")
+    if "dictionary" in mat.provenance:
+        d = mat.provenance["dictionary"]
+        click.echo(f"dictionary: {d['atoms']} canonical NDFs, relative error {d['relative_error']:.1%}")

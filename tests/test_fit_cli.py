@@ -135,6 +135,31 @@ def test_fit_in_worker_processes_is_the_same_fit(capture, tmp_path, capsys):
     assert code == 2 and "--jobs" in err
 
 
+def test_fit_writes_a_dictionary_of_canonical_ndfs(capture, tmp_path, capsys):
+    """--dictionary K: K canonical NDFs with a per-texel index and rotation (method.md §6
+    output) instead of one table per texel. The sample is one GGX turned per texel, so two
+    atoms hold it: each texel's NDF stays within 1 % of the dense fit's and as close to
+    the truth; coverage and the colour maps are the dense fit's."""
+    folder, truth = capture
+    assert _run(["fit", str(folder), "-o", str(tmp_path / "dense")], capsys)[0] == 0
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(tmp_path / "dict"), "--dictionary", "2"], capsys)
+    assert code == 0 and "dictionary: 2 canonical NDFs" in stdout
+    dense, comp = Material.load(tmp_path / "dense"), Material.load(tmp_path / "dict")
+    assert comp.n_ndfs == 2 and comp.observed is None
+    assert comp.provenance["dictionary"]["relative_error"] < 0.01
+    g = dense.grid
+
+    def ndfs(m):
+        return g.normalise(m.texel_ndfs().reshape(-1, *g.shape))
+
+    def rel(x, y):
+        return np.sqrt(((x - y) ** 2).sum((1, 2)) / (y ** 2).sum((1, 2)))
+    assert rel(ndfs(comp), ndfs(dense)).max() < 0.01
+    assert rel(ndfs(comp), ndfs(truth)).max() < 1.2 * rel(ndfs(dense), ndfs(truth)).max() + 0.005
+    np.testing.assert_array_equal(comp.coverage, dense.coverage)
+    np.testing.assert_array_equal(comp.ks, dense.ks)
+
+
 def test_synthesis_hook_and_refit(capture, tmp_path, capsys, monkeypatch):
     """With a synthesis module, its completed tables are refitted (method.md §5.5) and
     its masks and confidence are stored."""
