@@ -20,6 +20,11 @@ options skips finished chunks. The work folder is removed after a successful run
 
 Parallel: ``--jobs N`` fits N chunks at once, each in a worker process (spawned, BLAS
 limited to one thread each), which write the same checkpoints; memory grows with N.
+
+Large samples: each stage's per-texel tables and masks are gathered from the
+checkpoints into .npy memory maps in the work folder, and synthesis keeps its outputs
+there (resuming from them). ``--dictionary K`` writes K canonical NDFs with a per-texel
+index and rotation instead of one table per texel (7.9 GB of tables at 800² texels).
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ import multiprocessing as mp
 import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -134,6 +140,11 @@ def _fit_chunks(chunks: list[_Chunk], jobs: int, bar) -> None:
         for done in as_completed([pool.submit(_fit_chunk, c) for c in chunks]):
             done.result()
             bar.update()
+    except BrokenProcessPool as e:
+        raise click.ClickException(
+            f"a worker process of the {chunks[0].stage} stage died ({e}); out of memory? Each of the "
+            f"{jobs} workers holds one chunk: rerun with fewer --jobs or a smaller --chunk (the "
+            f"chunks already fitted are kept in {chunks[0].checkpoint.parent})") from e
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
