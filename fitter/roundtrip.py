@@ -60,6 +60,7 @@ class RoundTripConfig:
     noise: float = 0.0                     # relative sensor noise of the capture
     lobes: int | str = "auto"              # GGX lobes of the fitter's shape prior (fit --lobes)
     pool_eta: bool = False                 # one η for the sample (fit --pool-eta)
+    dictionary: int | None = None          # fit --dictionary K: K canonical NDFs, index and rotation
     baselines: tuple[str, ...] = tuple(BASELINES)
     views: tuple = None                    # default: novel_views.VIEWS
     resolution: int = 128
@@ -303,13 +304,14 @@ def _prepare_capture_folder(folder: Path, key: str) -> bool:
 
 # -- the fit ----------------------------------------------------------------------------------------
 def fit_capture(capture, out, progress: bool = True, lobes: int | str = "auto",
-                pool_eta: bool = False) -> tuple[Material, Material, dict]:
+                pool_eta: bool = False, dictionary: int | None = None) -> tuple[Material, Material, dict]:
     """``fit-material fit`` on the capture (:func:`fitter.fit_cli.fit_capture`: partial fit,
     synthesis, refit; method.md §5-6): the completed material (saved to ``out``), the
     partial one and the fit's statistics. Chunks of 2048 texels, PartialNDFFit's own."""
     from .fit_cli import fit_capture as fit
 
-    r = fit(capture, out, chunk=2048, lobes=lobes, pool_eta=pool_eta, progress=progress)
+    r = fit(capture, out, chunk=2048, lobes=lobes, pool_eta=pool_eta, dictionary=dictionary,
+            progress=progress)
     return r.material, r.partial, r.stats
 
 
@@ -516,7 +518,7 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
         held_m.save(out / "heldout")       # the held-out lights (no images: closed form)
     with stage("fit"):
         fit, partial, fit_stats = fit_capture(capture, out / "fit", progress=config.progress, lobes=config.lobes,
-                                              pool_eta=config.pool_eta)
+                                              pool_eta=config.pool_eta, dictionary=config.dictionary)
         partial.save(out / "partial")
     summary["fit"] = fit_stats
     with stage("baselines"):

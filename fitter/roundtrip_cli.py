@@ -38,6 +38,8 @@ def _common(f):
         click.option("--pool-eta/--per-texel-eta", default=None,
                      help="one η for the whole sample (fit --pool-eta; for samples of one material) or "
                           "one per texel  [default: per texel; the demo pools]"),
+        click.option("--dictionary", type=click.IntRange(min=1), default=None, metavar="K",
+                     help="fit --dictionary K: evaluate the fit written as K canonical NDFs"),
         click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
                      help="hold out every k-th light from the fit"),
         click.option("--resolution", type=click.IntRange(min=8), default=128, show_default=True,
@@ -54,11 +56,11 @@ def _common(f):
     return f
 
 
-def _config(geometry, rig, capture, noise, lobes, pool_eta, heldout_every, resolution, spp, reference_spp,
-            no_render, quiet, **extra) -> RoundTripConfig:
+def _config(geometry, rig, capture, noise, lobes, pool_eta, dictionary, heldout_every, resolution, spp,
+            reference_spp, no_render, quiet, **extra) -> RoundTripConfig:
     """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
     return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, lobes=lobes,
-                           pool_eta=bool(pool_eta),
+                           pool_eta=bool(pool_eta), dictionary=dictionary,
                            heldout_every=heldout_every, resolution=resolution, spp=spp,
                            reference_spp=reference_spp,
                            render=not no_render, progress=not quiet, **extra)

@@ -16,6 +16,7 @@ from fitter.roundtrip import (DEFAULT_GT, FIT, GroundTruth, RoundTripConfig, clo
 from fitter.roundtrip_cli import DEMO_RIG
 from fitter.samples import extract_samples
 from microfacet.exr import FormatError, read_channel
+from microfacet.material import Material
 from microfacet.procedural import tabulate_material
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,6 +130,22 @@ def test_demo_rig_satin_held_out_lights_reach_40_db(tmp_path):
                           pool_eta=True, progress=False)
     held = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)["held_out_lights"]
     assert held[FIT]["psnr"] >= 40.0
+    assert held[FIT]["psnr"] > max(held[n]["psnr"] for n in ("Ward iso", "Ward aniso", "GGX aniso")) + 10.0
+
+
+def test_demo_rig_round_trip_of_the_dictionary_output(tmp_path):
+    """fit --dictionary K through the round trip (demo rig, 12 × 12 texels, closed form):
+    the report evaluates the compressed material. With as many atoms as texels requested
+    (k-means keeps 114 of 144) the held-out lights stay ≥ 39.5 dB (40.1; 40.4 dense) and
+    far above the baselines; the dictionary's error is in the fit's provenance."""
+    cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
+                          pool_eta=True, progress=False, dictionary=144)
+    held = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)["held_out_lights"]
+    fit = Material.load(tmp_path / "rt" / "fit")
+    assert 16 < fit.n_ndfs <= 144 and fit.provenance["dictionary"]["relative_error"] < 0.05
+    assert set(np.unique(fit.ndf_index)) == set(range(fit.n_ndfs))      # every atom serves texels
+    assert np.all((fit.rotation >= 0) & (fit.rotation < 2 * np.pi)) and np.any(fit.rotation > 0)
+    assert held[FIT]["psnr"] >= 39.5
     assert held[FIT]["psnr"] > max(held[n]["psnr"] for n in ("Ward iso", "Ward aniso", "GGX aniso")) + 10.0
 
 
