@@ -317,7 +317,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
     else:
         mat = _material(grid, res, w, h, synthesized, confidence, provenance)
     mat.save(out)
-    if not keep_work:
+    if not keep_work:      # the returned arrays may map files in it; POSIX keeps them readable
         shutil.rmtree(work, ignore_errors=True)
     return FitResult(mat, partial, exclusions, stats)
 
