@@ -635,6 +635,8 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
         summary["fit_eta"] = {"percentiles_5_50_95": np.percentile(fit.eta, [5, 50, 95]).tolist(),
                               "fraction_below_1.1": float(np.mean(fit.eta < 1.1))}
         summary["partial_coverage_mean"] = float(np.mean(partial.coverage))
+        if "dictionary" in fit.provenance:
+            summary["fit_dictionary"] = fit.provenance["dictionary"]
         table = {"held-out lights": {n: v["psnr"] for n, v in summary["held_out_lights"].items()}}
         for key, mm in summary.get("views", {}).items():
             table[key] = {n: v["psnr"] for n, v in mm.items()}
@@ -756,10 +758,14 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
     sections.append(("NDFs", nd, figures["ndf"]))
     sections.append(("BRDF slices", "", figures.get("slices", [])))
     eta = summary["fit_eta"]
+    dic = summary.get("fit_dictionary")
+    dic = ("" if dic is None else f" The fit is written as a dictionary of {dic['atoms']} canonical NDFs with a "
+           f"per-texel index and rotation (fit --dictionary), {dic['relative_error']:.1%} relative error "
+           f"against its per-texel tables.")
     sections.append(("Parameter maps", f"<p>Mean coverage of the fit {summary['coverage_mean']:.3f}; fitted η "
                      f"(5th/50th/95th percentile) {', '.join(f'{v:.3g}' for v in eta['percentiles_5_50_95'])}, "
                      f"{eta['fraction_below_1.1']:.0%} of the texels below 1.1 (where the normalised Fresnel "
-                     f"term rises steeply towards grazing angles).</p>", figures["maps"]))
+                     f"term rises steeply towards grazing angles).{dic}</p>", figures["maps"]))
     tim = rep.html_table({"seconds": summary["timings_s"]}, list(summary["timings_s"]))
     sections.append(("Timings", tim, []))
     rep.write_html(out, f"Round trip: {summary['ground_truth_name']}", sections)

@@ -140,8 +140,11 @@ def test_demo_rig_round_trip_of_the_dictionary_output(tmp_path):
     far above the baselines; the dictionary's error is in the fit's provenance."""
     cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
                           pool_eta=True, progress=False, dictionary=144)
-    held = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)["held_out_lights"]
+    summary = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)
+    held = summary["held_out_lights"]
     fit = Material.load(tmp_path / "rt" / "fit")
+    assert summary["fit_dictionary"] == fit.provenance["dictionary"]
+    assert "dictionary of" in (tmp_path / "rt" / "index.html").read_text()
     assert 16 < fit.n_ndfs <= 144 and fit.provenance["dictionary"]["relative_error"] < 0.05
     assert set(np.unique(fit.ndf_index)) == set(range(fit.n_ndfs))      # every atom serves texels
     assert np.all((fit.rotation >= 0) & (fit.rotation < 2 * np.pi)) and np.any(fit.rotation > 0)
