@@ -75,7 +75,7 @@ def run_one(width: int, folder: Path, atoms: int = 0) -> dict:
         extra = {"atoms": len(canonical), "dictionary_s": time.perf_counter() - t2,
                  "dictionary_error": dictionary_error(G, res.tables, canonical, index, rotation),
                  "dense_mb": n * G.size * 4 / 2**20, "dictionary_mb": canonical.nbytes / 2**20}
-    return {**extra,"width": width, "texels": n, "wall_s": wall, "generate_s": t_gen,
+    return {**extra, "width": width, "texels": n, "wall_s": wall, "generate_s": t_gen,
             "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
             "error_unobserved": err, "clusters": s.get("clusters"),
             "distance_evaluations": s["distance_evaluations"],

@@ -44,7 +44,7 @@ import numpy as np
 from microfacet.capture import Manifest
 from microfacet.exr import write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
-from microfacet.material import Material
+from microfacet.material import Material, observed_fraction
 
 from . import heap
 from .cli import lobes_option
@@ -97,8 +97,7 @@ def _fit_chunk(c: _Chunk) -> Path:
     samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
     fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
            else refit(samples, c.completed, c.grid, **c.options))
-    write_npz_atomic(c.checkpoint, tables=fit.tables_, observed=fit.observed_, ks=fit.ks_,
-                     eta=fit.eta_, albedo=fit.albedo_, ok=fit.ok_, history=fit.history_,
+    write_npz_atomic(c.checkpoint, **{k: getattr(fit, f"{k}_") for k in _ARRAYS},
                      exclusions=np.array(json.dumps(samples.exclusions)))
     return c.checkpoint
 
@@ -217,39 +216,35 @@ def pooled_eta(eta, ok) -> float:
     return float(1.0 + np.exp(np.median(np.log(np.maximum(e - 1.0, 1e-9)))))
 
 
-def _texel_maps(res, w, h) -> dict:
-    """k_s, η and albedo of a stage's result as the material's (H, W) maps."""
+def _texel_maps(res, w, h, confidence=None) -> dict:
+    """k_s, η, albedo (of a stage's result) and synthesis ``confidence`` as the
+    material's (H, W) maps."""
     return dict(ks=np.maximum(res["ks"], 0.0).reshape(h, w, 3), eta=np.maximum(res["eta"], 1.0).reshape(h, w),
-                albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3))
+                albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3),
+                confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w))
 
 
 def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=None) -> Material:
     """One table per texel (index = texel number, rotation 0), with its masks."""
     return Material(
         grid=grid, ndf=res["tables"], ndf_index=np.arange(w * h).reshape(h, w), rotation=0.0,
-        **_texel_maps(res, w, h), observed=np.asarray(res["observed"], bool), synthesized=synthesized,
-        confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w),
-        provenance=provenance or {})
+        **_texel_maps(res, w, h, confidence), observed=np.asarray(res["observed"], bool),
+        synthesized=synthesized, provenance=provenance or {})
 
 
 def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=None,
-                         progress=True, chunk: int = 8192) -> Material:
+                         progress=True) -> Material:
     """``atoms`` canonical NDFs with a per-texel index and rotation (method.md §6's
     compact output; :func:`fitter.synthesis.to_dictionary`). The per-bin masks do not
     survive the compression; each texel's coverage (fraction of bins observed) does,
     and the dictionary's relative error against the tables goes to the provenance."""
     from .synthesis import dictionary_error, to_dictionary
 
-    n = w * h
     canonical, index, rotation = to_dictionary(grid, res["tables"], n_atoms=atoms, progress=progress)
-    observed = res["observed"]
-    coverage = np.concatenate([np.asarray(observed[a:a + chunk]).reshape(-1, grid.size).mean(1)
-                               for a in range(0, n, chunk)])
     err = dictionary_error(grid, res["tables"], canonical, index, rotation)
     return Material(
         grid=grid, ndf=canonical, ndf_index=index.reshape(h, w), rotation=rotation.reshape(h, w),
-        **_texel_maps(res, w, h), coverage=coverage.reshape(h, w),
-        confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w),
+        **_texel_maps(res, w, h, confidence), coverage=observed_fraction(res["observed"]).reshape(h, w),
         provenance={**(provenance or {}), "dictionary": {"atoms": len(canonical), "relative_error": err}})
 
 

@@ -51,6 +51,16 @@ _MAPS = {  # file, channel, trailing shape
 }
 
 
+def observed_fraction(observed, chunk: int = 8192) -> np.ndarray:
+    """Fraction of observed bins of each table, ``observed`` (K, n_theta, n_phi) bool
+    (a memory map too: read ``chunk`` tables at a time)."""
+    out = np.zeros(len(observed))
+    for a in range(0, len(observed), chunk):
+        part = np.asarray(observed[a:a + chunk])
+        out[a:a + len(part)] = part.reshape(len(part), -1).mean(1)
+    return out
+
+
 @dataclass
 class Material:
     """A spatially varying tabulated microfacet material (method.md §2)."""
@@ -79,7 +89,7 @@ class Material:
         if self.coverage is None:
             in_range = self.ndf_index.size and 0 <= self.ndf_index.min() and \
                 self.ndf_index.max() < len(self.ndf)
-            self.coverage = (self.observed.reshape(len(self.ndf), -1).mean(1)[self.ndf_index]
+            self.coverage = (observed_fraction(self.observed)[self.ndf_index]
                              if self.observed is not None and in_range
                              else np.ones((h, w), np.float32))  # validate() reports bad indices
         self.coverage = np.asarray(self.coverage, np.float32)
