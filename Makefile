@@ -26,6 +26,7 @@ demo: setup
 	$(VENV)/bin/fit-material demo -o out/demo
 
 test: setup
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
 
 bench: setup

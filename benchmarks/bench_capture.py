@@ -22,7 +22,7 @@ import mitsuba_plugin  # noqa: F401,E402
 
 from microfacet.procedural import tabulate_material  # noqa: E402
 from rig.camera import SimulatedCamera  # noqa: E402
-from rig.cli import run  # noqa: E402
+from rig.capture import run_capture  # noqa: E402
 from rig.config import RigConfig  # noqa: E402
 from rig.plan import make_plan  # noqa: E402
 
@@ -51,7 +51,7 @@ def main():
         for name, spec in (("diffuse", "diffuse:0.5"), ("tabulated GGX", tmp / "ggx")):
             out = tmp / f"cap_{name.replace(' ', '_')}"
             t = time.perf_counter()
-            m = run(out, spec, None, progress=False)
+            m = run_capture(out, spec, None, progress=False)
             rows.append((f"default capture, {name}", len(m.images), time.perf_counter() - t))
             print(f"{name}: driver recoveries during the capture: {len(m.rig['recoveries'])}")
     c = rig.camera()

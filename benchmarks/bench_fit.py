@@ -1,4 +1,4 @@
-"""Benchmark of the per-texel partial fit (method.md §5): texels per second and peak
+"""Benchmark of the per-texel partial fit (docs/method.md §5): texels per second and peak
 memory at 128² and 800² texels (the paper's size).
 
 Samples are generated directly from a known material (fitter.samples.reference_samples:
@@ -15,7 +15,7 @@ chunk does the same work, independently of the others.
 (:func:`fitter.heap.keep_freed_memory`); ``--compare-malloc`` runs both settings, each in
 its own process, and prints their ratio.
 
-``--compare-jobs N`` times ``fit-material fit`` itself (:func:`fitter.fit_cli.fit_capture`,
+``--compare-jobs N`` times ``fit-material fit`` itself (:func:`fitter.pipeline.fit_capture`,
 partial fit only) on an ideal capture folder written for it (``--jobs-size``² texels,
 ``--lights``, closed form), with 1 and with N worker processes on the same chunks, and
 prints the speed-up; the materials must be identical.
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fitter.fit_cli import fit_capture
+from fitter.pipeline import fit_capture
 from fitter.heap import keep_freed_memory
 from fitter.partial import PartialNDFFit
 from fitter.samples import reference_samples

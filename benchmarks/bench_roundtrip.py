@@ -16,10 +16,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fitter.roundtrip import (DEFAULT_GT, FIT, RGL_DIR, RoundTripConfig,  # noqa: E402
-                              format_table, noise_floor_line, run_roundtrip)
 from fitter.heap import keep_freed_memory  # noqa: E402
-from fitter.roundtrip_cli import DEMO_RIG, DEMO_TEXELS  # noqa: E402
+from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_TEXELS, FIT, RGL_DIR,  # noqa: E402
+                                       RoundTripConfig)
+from material_roundtrip.report import format_table, noise_floor_line  # noqa: E402
+from material_roundtrip.run import run_roundtrip  # noqa: E402
 
 
 def main(argv=None) -> int:

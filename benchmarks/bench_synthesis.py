@@ -1,4 +1,4 @@
-"""Benchmark of example-based microfacet synthesis (method.md §6, issue 5).
+"""Benchmark of example-based microfacet synthesis (docs/method.md §6, issue 5).
 
 For each size N = W × W texels: a concentric brushed-metal ground truth is observed with
 the reference single-view geometry (4 cm sample), written to .npy memory maps on disk
@@ -31,13 +31,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "helpers"))   # the synthetic partial captures of the tests
 
 
 def run_one(width: int, folder: Path, atoms: int = 0) -> dict:
     import numpy as np
 
+    from synthesis_testdata import default_manifest, partial_capture, relative_l2
+
     from fitter.synthesis import dictionary_error, synthesize, to_dictionary
-    from fitter.synthesis_testdata import default_manifest, partial_capture, relative_l2
     from microfacet.grid import DEFAULT_GRID as G
     from microfacet.procedural import tabulate_material
 

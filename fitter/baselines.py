@@ -1,7 +1,7 @@
 """Analytic baselines fitted per texel to the same samples as the tabulated model
-(method.md §7): isotropic Ward, anisotropic Ward (Ward 1992) and anisotropic GGX.
+(docs/method.md §7): isotropic Ward, anisotropic Ward (Ward 1992) and anisotropic GGX.
 
-Every baseline has the dichromatic form of method.md §2 with an analytic specular lobe,
+Every baseline has the dichromatic form of docs/method.md §2 with an analytic specular lobe,
 
     ρ(i, o) = a_d/π + k_s · g(i, o; θ)          (per RGB channel; θ shared by channels)
 
@@ -10,9 +10,9 @@ Every baseline has the dichromatic form of method.md §2 with an analytic specul
   with φ_h measured from a fitted tangent direction (angle ψ); isotropic: α_u = α_v.
   Written as D_Ward(h) cos³θ_h / (4 √(cos θ_i cos θ_o)) with D_Ward from
   :func:`microfacet.analytic.ward`, so the lobe is defined once.
-- GGX: our microfacet model (method.md §2) with the anisotropic GGX NDF turned by ψ,
+- GGX: our microfacet model (docs/method.md §2) with the anisotropic GGX NDF turned by ψ,
   g = F̂(i·h; η) D_GGX(h) / (4 σ(i) σ(o)), σ(k) = (k·n)(1 + Λ(k)) (Smith = the
-  projected area of method.md §2). Its material folder renders with
+  projected area of docs/method.md §2). Its material folder renders with
   ``tabulated_microfacet``.
 
 Fitting is vectorised over texels: for a given θ the colours (a_d, k_s) are the
@@ -28,26 +28,19 @@ lights, ``wo`` (N, 3) towards the camera, ``rho`` (Q, N, 3), ``valid`` (Q, N), a
 """
 from __future__ import annotations
 
-import json
-import os
-import shutil
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from microfacet import analytic, ops
-from microfacet.exr import (FormatError, read_channel, read_channels, read_format_json, replace_folder,
-                            write_exr)
 from microfacet.grid import DEFAULT_GRID, NDFGrid, rotate_z
 from microfacet.material import Material
+from microfacet.ward_maps import WardMaps
 
 #: Bounds of the roughness and of the GGX baseline's index of refraction during fitting:
 #: η from the floor of ops.ETA_FIT_RANGE (why it is not 1 is said there) to that of
 #: dense dielectrics.
 ALPHA_MIN, ALPHA_MAX = 0.01, 1.5
-ETA_MIN, ETA_MAX = ops.ETA_FIT_RANGE[0], 4.0
-WARD_FORMAT = "ward-parameter-maps"
+GGX_ETA_RANGE = (ops.ETA_FIT_RANGE[0], 4.0)
 
 
 def _unit(v):
@@ -55,7 +48,7 @@ def _unit(v):
 
 
 def half_vectors(wi, wo):
-    """h = normalize(i + o) (method.md §1); ``wo`` broadcasts against ``wi``."""
+    """h = normalize(i + o) (docs/method.md §1); ``wo`` broadcasts against ``wi``."""
     return _unit(wi + wo)
 
 
@@ -72,7 +65,7 @@ def ward_lobe(wi, wo, alpha_u, alpha_v, angle):
 
 
 def ggx_lobe(wi, wo, alpha_u, alpha_v, angle, eta):
-    """F̂ D_GGX / (4 σ(i) σ(o)) of method.md §2 with an anisotropic GGX NDF turned by
+    """F̂ D_GGX / (4 σ(i) σ(o)) of docs/method.md §2 with an anisotropic GGX NDF turned by
     ``angle`` about n; (Q, N). ``wo`` (N, 3) or (Q, N, 3): σ(o) is computed at its shape."""
     h = half_vectors(wi, wo)
     d = analytic.ggx(rotate_z(h, -angle), alpha_u, alpha_v)
@@ -366,8 +359,8 @@ class AnisotropicWard(AnalyticBaseline):
 
 
 class AnisotropicGGX(AnalyticBaseline):
-    """Our microfacet model (method.md §2) with an anisotropic GGX NDF turned by ψ and a
-    fitted Fresnel index η ∈ [ETA_MIN, ETA_MAX]."""
+    """Our microfacet model (docs/method.md §2) with an anisotropic GGX NDF turned by ψ and a
+    fitted Fresnel index η in GGX_ETA_RANGE."""
 
     name = "ggx_aniso"
     theta_names = ("log_alpha_u", "log_alpha_v", "angle", "log_eta_minus_1")
@@ -379,7 +372,7 @@ class AnisotropicGGX(AnalyticBaseline):
     def _clip(self, theta):
         theta = theta.copy()
         theta[:, :2] = np.clip(theta[:, :2], np.log(ALPHA_MIN), np.log(ALPHA_MAX))
-        theta[:, 3] = np.clip(theta[:, 3], np.log(ETA_MIN - 1.0), np.log(ETA_MAX - 1.0))
+        theta[:, 3] = np.clip(theta[:, 3], np.log(GGX_ETA_RANGE[0] - 1.0), np.log(GGX_ETA_RANGE[1] - 1.0))
         return theta
 
     def _decode(self, theta):
@@ -410,66 +403,11 @@ class AnisotropicGGX(AnalyticBaseline):
                                     "alpha_log_step": log_step})
 
 
-# -- Ward parameter maps: what mitsuba_plugin/ward.py renders ------------------------------
-@dataclass
-class WardMaps:
-    """Per-texel Ward parameters, the on-disk input of the ``ward`` Mitsuba BSDF.
-
-    A folder: ``ward.json`` (format, texels), ``albedo.exr`` (RGB), ``ks.exr`` (RGB ρ_s),
-    ``alpha.exr`` (channels alpha_u, alpha_v) and ``rotation.exr`` (channel angle, the
-    tangent rotation ψ about n, radians). Texel lookup as in :mod:`microfacet.material`.
-    """
-
-    albedo: np.ndarray    # (H, W, 3)
-    ks: np.ndarray        # (H, W, 3)
-    alpha_u: np.ndarray   # (H, W)
-    alpha_v: np.ndarray   # (H, W)
-    angle: np.ndarray     # (H, W)
-
-    @classmethod
-    def from_baseline(cls, model: AnalyticBaseline, height: int, width: int) -> "WardMaps":
-        m = model.maps(height, width)
-        return cls(m["albedo"], m["ks"], np.maximum(m["alpha_u"], ALPHA_MIN),
-                   np.maximum(m["alpha_v"], ALPHA_MIN), m["angle"])
-
-    def save(self, folder) -> Path:
-        folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = folder.with_name(f".{folder.name}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        h, w = self.angle.shape
-        write_exr(tmp / "albedo.exr", {"RGB": self.albedo})
-        write_exr(tmp / "ks.exr", {"RGB": self.ks})
-        write_exr(tmp / "alpha.exr", {"alpha_u": self.alpha_u, "alpha_v": self.alpha_v})
-        write_exr(tmp / "rotation.exr", {"angle": self.angle})
-        (tmp / "ward.json").write_text(json.dumps(
-            {"format": WARD_FORMAT, "version": 1, "texels": {"width": w, "height": h},
-             "brdf": "a_d/pi + ks exp(-tan^2(th_h)(cos^2 phi/au^2 + sin^2 phi/av^2)) / "
-                     "(4 pi au av sqrt(cos_i cos_o)), phi from the tangent turned by angle"},
-            indent=2) + "\n")
-        return replace_folder(tmp, folder)
-
-    @classmethod
-    def load(cls, folder) -> "WardMaps":
-        folder = Path(folder)
-        meta_path = folder / "ward.json"
-        meta = read_format_json(meta_path, WARD_FORMAT, None, "Ward parameter file",
-                                missing="file is missing (not a Ward parameter folder?)")
-        try:
-            h, w = int(meta["texels"]["height"]), int(meta["texels"]["width"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise FormatError(meta_path, f"bad or missing field ({e})") from e
-        maps = cls(read_channel(folder / "albedo.exr", "RGB", (h, w, 3)),
-                   read_channel(folder / "ks.exr", "RGB", (h, w, 3)),
-                   *read_channels(folder / "alpha.exr", ("alpha_u", "alpha_v"), (h, w)),
-                   read_channel(folder / "rotation.exr", "angle", (h, w)))
-        for name in ("albedo", "ks", "alpha_u", "alpha_v", "angle"):
-            if not np.all(np.isfinite(getattr(maps, name))):
-                raise FormatError(folder, f"{name} map contains NaN or Inf")
-        if min(maps.alpha_u.min(), maps.alpha_v.min()) <= 0:
-            raise FormatError(folder / "alpha.exr", "roughness must be positive")
-        return maps
+def ward_maps(model: AnalyticBaseline, height: int, width: int) -> WardMaps:
+    """A fitted Ward baseline as the Ward parameter folder that the ``ward`` BSDF renders."""
+    m = model.maps(height, width)
+    return WardMaps(m["albedo"], m["ks"], np.maximum(m["alpha_u"], ALPHA_MIN),
+                    np.maximum(m["alpha_v"], ALPHA_MIN), m["angle"])
 
 
 BASELINES = {cls.name: cls for cls in (IsotropicWard, AnisotropicWard, AnisotropicGGX)}

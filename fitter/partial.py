@@ -1,6 +1,6 @@
-"""Per-texel partial NDFs, k_s, η and albedo from BRDF samples (method.md §5).
+"""Per-texel partial NDFs, k_s, η and albedo from BRDF samples (docs/method.md §5).
 
-:class:`PartialNDFFit` follows method.md §5 step by step, vectorised over a chunk of
+:class:`PartialNDFFit` follows docs/method.md §5 step by step, vectorised over a chunk of
 texels (matrix products and ``bincount`` scatters, no Python loop per texel):
 
 1. BRDF samples ρ_q come from :mod:`fitter.samples`.
@@ -33,7 +33,7 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
    the largest η within ETA_TOLERANCE of the best misfit above the noise floor
    (:func:`conservative_eta`, :func:`noise_misfit`).
 
-Identifiability of η and the fallback (method.md §5 says nothing here): with one fixed
+Identifiability of η and the fallback (docs/method.md §5 says nothing here): with one fixed
 view, each half vector is seen with exactly one light, so cos θ_d = o·h is a function of
 h and, for a single texel, F̂(o·h; η) D(h) cannot be split without a prior on the shape
 of D (nor can a_d be split from the long tails of the lobe). The prior is a sum of
@@ -45,7 +45,7 @@ of D (nor can a_d be split from the long tails of the lobe). The prior is a sum 
 weighted linear least squares (several lobes: EM-like backfitting). η is the value for
 which E = P/F̂ is best explained by the prior; a_d is what the prior's specular leaves
 in the dimmest samples; the prior is the base of the ratio splatting and the documented
-fallback in unobserved bins (fitter/README-section.md). :func:`refit`, after synthesis
+fallback in unobserved bins (docs/fitting.md). :func:`refit`, after synthesis
 (§6) has completed the NDFs, takes σ and the unobserved bins from the completed tables.
 
 Known limit: when one lobe of a two-lobe NDF lies mostly outside the observed patch
@@ -61,15 +61,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from microfacet import ops
+from microfacet.ops import LUMINANCE
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.tables import SIGMA_GRID
 
 from .samples import TexelSamples
 
-#: Rec. 709 luminance weights: the one channel the NDF is fitted in (method.md §5.3).
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 #: The η search range (F̂ is almost flat beyond 20; see ops.ETA_FIT_RANGE for the floor).
-ETA_FIT_MIN, ETA_MAX = ops.ETA_FIT_RANGE
+ETA_LOW, ETA_HIGH = ops.ETA_FIT_RANGE
 #: Samples with E below this fraction of the texel's peak carry no weight in the lobe fit.
 SIGNAL_FLOOR = 1e-3
 #: The lobe fit weighs relative errors of E by (E / E_max)^this: > 0 makes the bright
@@ -118,7 +117,7 @@ ETA_TOLERANCE = 0.1
 
 # -- geometry ------------------------------------------------------------------------------
 def half_vectors(wi, wo):
-    """h = normalize(i + o) (method.md §1) and cos θ_d = i·h, for wi (Q, N, 3), wo (N, 3)."""
+    """h = normalize(i + o) (docs/method.md §1) and cos θ_d = i·h, for wi (Q, N, 3), wo (N, 3)."""
     h = wi + wo[None]
     h = h / np.linalg.norm(h, axis=-1, keepdims=True)
     return h, np.sum(wi * h, axis=-1)
@@ -132,7 +131,7 @@ def slope_features(h):
     return np.stack([np.ones_like(sx), sx, sy, sx * sx, sy * sy, sx * sy], -1), cz ** 4
 
 
-# -- σ (method.md §2), as the renderer computes it ---------------------------------------
+# -- σ (docs/method.md §2), as the renderer computes it ---------------------------------------
 @lru_cache(maxsize=4)
 def _sigma_matrix(grid: NDFGrid, sigma_grid: NDFGrid) -> np.ndarray:
     """(sigma_grid.size, grid.size) float32 S with S @ D = σ at the σ-table directions."""
@@ -542,8 +541,8 @@ def conservative_eta(t, res, tol: float, floor=0.0, refine: bool = True) -> np.n
 
 
 def eta_candidates(n: int = 16) -> np.ndarray:
-    """η values of the grid search: log-spaced in η − 1 over [ETA_FIT_MIN − 1, ETA_MAX − 1]."""
-    return 1.0 + np.geomspace(ETA_FIT_MIN - 1.0, ETA_MAX - 1.0, n)
+    """η values of the grid search: log-spaced in η − 1 over [ETA_LOW − 1, ETA_HIGH − 1]."""
+    return 1.0 + np.geomspace(ETA_LOW - 1.0, ETA_HIGH - 1.0, n)
 
 
 @dataclass
@@ -567,20 +566,20 @@ class _Chunk:
 
 
 class PartialNDFFit:
-    """Fit partial per-texel NDFs, k_s, η and albedo to samples (method.md §5).
+    """Fit partial per-texel NDFs, k_s, η and albedo to samples (docs/method.md §5).
 
     Parameters: ``grid`` the NDF layout; ``n_iter``/``tol`` the σ/D fixed-point
     iteration (stop when the mean relative L2 change of the tables falls below ``tol``);
     ``diffuse_percentile`` for the first diffuse estimate; ``n_eta`` η candidates;
     ``chunk`` texels processed at once; ``raster``/``close`` define the observed region;
-    ``init`` the starting guess for σ: None (σ = 1 on the first pass, method.md §5.4) or
+    ``init`` the starting guess for σ: None (σ = 1 on the first pass, docs/method.md §5.4) or
     tables (nt, nphi) / (N, nt, nphi) from which σ is computed; ``eta`` fixes η (one value,
     or one per texel) instead of fitting it; ``n_lobes`` lobes in the shape prior (1 for single-lobe materials, 2 for
     satin-like ones, or "auto": 1 or 2 per texel, chosen by misfit at the end of round 0
     and then held), ``sweeps``/``warm_sweeps`` their EM rounds (cold / warm-started);
     ``eta_rounds`` η searches, each followed by the fixed-point iteration at that η;
     ``eta_tolerance`` the misfit tolerance of the η choice (ETA_TOLERANCE; 0 = best fit);
-    ``diffuse``: "prior" (a_d from the prior's residual, method.md §5.2 made exact) or
+    ``diffuse``: "prior" (a_d from the prior's residual, docs/method.md §5.2 made exact) or
     "percentile" (the paper's low percentile only; biased high by the lobe's tails);
     ``dim_fraction`` of the samples used for a_d; ``diffuse_start`` "ggx" or
     "percentile", the first a_d of single-lobe texels (:meth:`_initial_diffuse`; with
@@ -743,7 +742,7 @@ class PartialNDFFit:
     @staticmethod
     def _specular(c, diffuse, sig_i, sig_o):
         """ρ_s = ρ − a_d/π (Q, N, 3), its luminance Y and P = 4 Y σ(i) σ(o) = k_s F̂ D
-        at the samples (method.md §5.3-5.4)."""
+        at the samples (docs/method.md §5.3-5.4)."""
         spec = np.where(c.valid[..., None], c.rho - diffuse[None], 0.0)
         y = spec @ LUMINANCE
         return spec, y, 4.0 * y * sig_i * sig_o[None]
@@ -755,7 +754,7 @@ class PartialNDFFit:
         broad lobe from the diffuse part where the fixed point of :meth:`_diffuse` moves
         a_d only slowly (from a percentile start, k_s of an α = 0.7 GGX was 27 % off
         after the iterations; see also :meth:`_hold_broad`). For the others (GGX cannot
-        fit a satin's two lobes): ``current``, or a low percentile of ρ (method.md §5.2).
+        fit a satin's two lobes): ``current``, or a low percentile of ρ (docs/method.md §5.2).
         With "auto" lobes the single-lobe texels restart from the GGX albedo once their
         count is chosen (end of round 0); a GGX start before the choice misleads it on
         satin texels."""
@@ -807,11 +806,11 @@ class PartialNDFFit:
         return np.where(c.valid & (r > SIGNAL_FLOOR), np.clip(r / 0.01, 0.0, 1.0), 0.0)
 
     def _search_eta(self, c, p, lobe, eta, floor, coarse: bool):
-        """η per texel (method.md §5.7, with the prior of the module docstring): the
+        """η per texel (docs/method.md §5.7, with the prior of the module docstring): the
         largest η for which E = P / F̂(η) is explained by the prior to within
         ETA_TOLERANCE of the best misfit above the noise ``floor`` (:func:`noise_misfit`;
         :func:`conservative_eta`). With ``coarse``: a
-        log-spaced grid over [ETA_FIT_MIN, ETA_MAX], then 9 values spanning the chosen
+        log-spaced grid over [ETA_LOW, ETA_HIGH], then 9 values spanning the chosen
         one's neighbours; otherwise 9 values around the current η. Every candidate's
         lobes start from the converged ones."""
         n = p.shape[1]
@@ -825,7 +824,7 @@ class PartialNDFFit:
         t = centre[None] + np.linspace(-step, step, 9)[:, None]
         res = self._eta_residuals(c, p, t, lobe)
         return np.clip(1.0 + np.exp(conservative_eta(t, res, self.eta_tolerance, floor)),
-                       ETA_FIT_MIN, ETA_MAX)
+                       ETA_LOW, ETA_HIGH)
 
     def _eta_residuals(self, c, p, t, warm):
         """Misfit of the prior for η = 1 + exp(t), t (K, N) per texel: (K, N)."""
@@ -853,7 +852,7 @@ class PartialNDFFit:
     def _tabulate(self, c, e, lobe, base):
         """Table of k_s D: prior × push-pulled ratio inside the observed region, the prior
         (or, in :func:`refit`, the completed table) outside; then k_s = ∫ P (h·n) dω and
-        D = P / k_s (method.md §5.6)."""
+        D = P / k_s (docs/method.md §5.6)."""
         g = self.grid
         prior_s = lobe.evaluate(c.feats_q, c.cos4)
         prior_b = lobe.evaluate_shared(*slope_features(g.centre_directions.reshape(-1, 3)))
@@ -882,7 +881,7 @@ class PartialNDFFit:
 
     @staticmethod
     def _chroma(spec, y, valid):
-        """RGB ratio of the specular part (method.md §5.3), least squares against Y, scaled
+        """RGB ratio of the specular part (docs/method.md §5.3), least squares against Y, scaled
         so that its luminance is 1 (then k_s = k_s,Y · chroma)."""
         w = np.where(valid & (y > 0), y, 0.0)
         num = np.einsum("qn,qnc->nc", w, spec)
@@ -894,7 +893,7 @@ class PartialNDFFit:
 
     def _diffuse(self, c, prior_s, chroma, eta, sig_i, sig_o):
         """a_d/π = median of ρ − predicted specular over the dimmest ``dim_fraction`` of the samples
-        (method.md §5.2). The prediction is the smooth prior (lobe or base table), not the
+        (docs/method.md §5.2). The prediction is the smooth prior (lobe or base table), not the
         data-interpolating table: that one would absorb any constant offset, so that every
         a_d would be a fixed point. Taking the dimmest samples keeps a misfit of the prior at the
         peak out of the estimate."""

@@ -1,4 +1,4 @@
-"""From a capture folder to per-texel BRDF samples (method.md §5, step 1).
+"""From a capture folder to per-texel BRDF samples (docs/method.md §5, step 1).
 
 The sample is planar, so every image is rectified onto the texel grid by the camera's
 pinhole projection (:meth:`microfacet.capture.Camera.project`; on the plane z = 0 it is
@@ -23,7 +23,7 @@ Exclusions are never silent. :func:`extract_samples` drops, and lists in
 
 A dropped sample has ``valid = False``. If fewer than ``min_image_fraction`` of the
 images are usable (or any is unusable with ``strict=True``) a
-:class:`~microfacet.exr.FormatError` naming the files is raised instead.
+:class:`~microfacet.errors.FormatError` naming the files is raised instead.
 """
 from __future__ import annotations
 
@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from microfacet.capture import Camera, Manifest
-from microfacet.exr import FormatError, read_channel
+from microfacet.errors import FormatError
+from microfacet.exr import read_channel
 from microfacet.radiometry import brdf_from_radiance, light_directions, view_directions
 
 
@@ -107,7 +108,7 @@ def bilinear_taps(camera: Camera, uv):
 
 def extract_samples(folder, manifest: Manifest | None = None, texels=None, strict: bool = False,
                     min_image_fraction: float = 0.5, progress: bool = False) -> TexelSamples:
-    """BRDF samples of the selected texels from the capture in ``folder`` (method.md §5.1).
+    """BRDF samples of the selected texels from the capture in ``folder`` (docs/method.md §5.1).
 
     Reads every image once; call it per chunk of texels to bound memory (Q × N × 3
     values). See the module docstring for what is excluded and reported.

@@ -1,4 +1,4 @@
-"""Example-based microfacet synthesis (method.md §6; Wang et al. 2008): complete every
+"""Example-based microfacet synthesis (docs/method.md §6; Wang et al. 2008): complete every
 texel's partial NDF from rotated partial NDFs of other texels.
 
     result = synthesize(grid, tables, observed)            # accelerated (default)
@@ -54,7 +54,7 @@ import numpy as np
 import scipy.fft
 from tqdm.auto import tqdm
 
-from microfacet.exr import write_atomic, write_npz_atomic
+from microfacet.files import write_atomic, write_npz_atomic
 from microfacet.grid import NDFGrid
 
 from .synthesis_match import (FEATURE_POWER, SUBSTEPS, ExampleSpectra, TargetSpectra,
@@ -219,7 +219,7 @@ def _count(stats, pairs, refined, n_phi, substeps):
 def _grow(grid: NDFGrid, tables, known, conf, reach, params: SynthesisParams, stats,
           progress=False, desc="synthesis rounds"):
     """Complete the (small, in-memory) set ``tables`` (n, nt, nφ) float32 with masks
-    ``known`` in place (method.md §6); returns the synthesised mask. ``conf`` (n,) is
+    ``known`` in place (docs/method.md §6); returns the synthesised mask. ``conf`` (n,) is
     lowered in place to the confidence of the fills each texel received."""
     n = len(tables)
     n_phi = grid.n_phi
@@ -377,7 +377,7 @@ def synthesize(grid: NDFGrid, tables, observed, *, method: str = "accelerated",
                progress: bool = True, seed: int = 0, workdir=None,
                **tuning) -> SynthesisResult:
     """Complete the partial NDFs ``tables`` (T, n_theta, n_phi), meaningful where
-    ``observed`` (bool, same shape), by example-based microfacet synthesis (method.md §6).
+    ``observed`` (bool, same shape), by example-based microfacet synthesis (docs/method.md §6).
 
     ``method``: "accelerated" (clustering + approximate nearest neighbours) or "brute"
     (the reference, for small inputs). ``min_overlap``: minimum overlap of two masks, as a
@@ -576,7 +576,7 @@ def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
     """Compress completed tables (T, n_theta, n_phi) into ``n_atoms`` canonical NDFs and a
     per-texel index and rotation, in the material convention: D_x ≈ NDFGrid.rotate(
     canonical[index[x]], rotation[x]) up to scale (canonical tables are normalised,
-    method.md §2; the scale is k_s's).
+    docs/method.md §2; the scale is k_s's).
 
     Texels are clustered (MiniBatchKMeans) on rotation-invariant descriptors; each texel is
     aligned to its cluster's most central member by the same rotation search as synthesis

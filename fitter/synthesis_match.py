@@ -1,8 +1,8 @@
-"""Rotation-invariant matching of partial NDFs (method.md §6): the distance, its FFT
+"""Rotation-invariant matching of partial NDFs (docs/method.md §6): the distance, its FFT
 evaluation over every cyclic rotation, and the sub-bin refinement.
 
 Shape features. A partial table D_x is meaningful only on its known mask m_x and only up
-to an unknown scale (k_s F̂ is found after synthesis, method.md §5 step 6). We compare
+to an unknown scale (k_s F̂ is found after synthesis, docs/method.md §5 step 6). We compare
 the features g = (D / c)^½ (c = mean of D over the known bins): the square root keeps
 the comparison scale-covariant while stopping a specular peak from outweighing its
 shoulders and tails. Between a target x and an example y turned by r the distance is
@@ -15,7 +15,7 @@ hold at least ``min_overlap`` bins. Every sum over O is a masked correlation alo
 
     N = ⟨m_x, m_y,r⟩,  S_xx = ⟨g_x², m_y,r⟩,  S_yy = ⟨m_x, g²_y,r⟩,  S_xy = ⟨g_x, g_y,r⟩,
 
-so one FFT along φ per ring gives all n_φ cyclic shifts at once (method.md §3): the sum
+so one FFT along φ per ring gives all n_φ cyclic shifts at once (docs/method.md §3): the sum
 over rings of x̂_ring · conj(ŷ_ring) is, frequency by frequency, a matrix product over
 rings. Rotation by a fraction f of a bin interpolates linearly between the shifts s and
 s + 1 (exactly what NDFGrid.rotate does), so on the set where both are known the sums

@@ -1,4 +1,4 @@
-"""Analytic NDFs, to tabulate as ground truth and as baselines (method.md §7).
+"""Analytic NDFs, to tabulate as ground truth and as baselines (docs/method.md §7).
 
 Each function maps unit half vectors ``h`` (..., 3) in the texel frame to D(h), with the
 normalisation ∫ D (h·n) dω = 1 holding analytically (GGX, Beckmann, the sheared satin

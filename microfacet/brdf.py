@@ -1,4 +1,4 @@
-"""The full BRDF of method.md §2 for a material, evaluated with numpy.
+"""The full BRDF of docs/method.md §2 for a material, evaluated with numpy.
 
 This is the reference evaluation: the rig's closed-form check, the fitter's forward
 model and the tests use it; the Mitsuba plugin evaluates the same formulas from
@@ -42,12 +42,12 @@ class BRDF:
         return lookup(self.material.grid, self._ndf, t, hc)
 
     def sigma(self, rows, cols, k):
-        """Projected area σ(k) of each texel's microsurface seen from k (method.md §2)."""
+        """Projected area σ(k) of each texel's microsurface seen from k (docs/method.md §2)."""
         t, kc = self._canonical(rows, cols, k)
         return lookup(self.sigma_grid, self._sigma, t, kc)
 
     def masking(self, rows, cols, k):
-        """G1(k) = (k·n) / σ(k) (Ashikhmin, Premože and Shirley 2000; method.md §2)."""
+        """G1(k) = (k·n) / σ(k) (Ashikhmin, Premože and Shirley 2000; docs/method.md §2)."""
         return np.maximum(k[..., 2], 0.0) / self.sigma(rows, cols, k)
 
     def specular(self, rows, cols, wi, wo):

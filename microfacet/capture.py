@@ -1,4 +1,4 @@
-"""The capture folder (method.md §4): HDR images plus ``manifest.json``.
+"""The capture folder (docs/method.md §4): HDR images plus ``manifest.json``.
 
 The format is device-agnostic: a pinhole camera in the computer-vision convention
 (camera x right, y down, z forward; pixel (col, row) has its centre at (col + ½, row + ½)),
@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .exr import FormatError, read_channel, read_format_json, write_text_atomic
+from .errors import FormatError
+from .exr import read_channel
+from .files import read_format_json, write_text_atomic
 
 FORMAT_NAME = "microfacet-capture"
 FORMAT_VERSION = 1

@@ -1,4 +1,4 @@
-"""The polar NDF grid of method.md §3, and everything that only depends on its layout.
+"""The polar NDF grid of docs/method.md §3, and everything that only depends on its layout.
 
 A table holds D at the centres of ``n_theta`` rings × ``n_phi`` azimuth bins over the
 hemisphere of half vectors. Rings are uniform in a warped coordinate ``u ∈ [0, 1]``,
@@ -28,7 +28,7 @@ TWO_PI = 2.0 * np.pi
 
 @dataclass(frozen=True)
 class NDFGrid:
-    """Layout of a tabulated NDF (method.md §3)."""
+    """Layout of a tabulated NDF (docs/method.md §3)."""
 
     n_theta: int = 32
     n_phi: int = 96
@@ -152,11 +152,11 @@ class NDFGrid:
 
     @cached_property
     def normalisation_weights(self) -> np.ndarray:
-        """c with c @ D = ∫ D(h) (h·n) dω (method.md §2)."""
+        """c with c @ D = ∫ D(h) (h·n) dω (docs/method.md §2)."""
         return self.integration_weights(lambda h: h[:, 2])
 
     def projected_area_matrix(self, k) -> np.ndarray:
-        """(M, size) matrix S with S @ D = σ(k_m) = ∫ max(0, k_m·h) D(h) dω (method.md §2)."""
+        """(M, size) matrix S with S @ D = σ(k_m) = ∫ max(0, k_m·h) D(h) dω (docs/method.md §2)."""
         k = np.asarray(k, dtype=np.float64).reshape(-1, 3)
         return self.integration_weights(lambda h: np.maximum(h @ k.T, 0.0))
 

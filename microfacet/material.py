@@ -14,7 +14,7 @@
 
 Texel (row, col) covers uv ∈ [col/W, (col+1)/W) × [row/H, (row+1)/H), row 0 being the
 first row of each EXR (Mitsuba's bitmap convention). The NDF of texel x is
-D_x(h) = D_{index(x)}(R_z(−angle(x)) h). See method.md §2-3 for the model.
+D_x(h) = D_{index(x)}(R_z(−angle(x)) h). See docs/method.md §2-3 for the model.
 """
 from __future__ import annotations
 
@@ -26,7 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .exr import FormatError, read_channel, read_exr, read_format_json, replace_folder, write_exr
+from .errors import FormatError
+from .exr import read_channel, read_exr, write_exr
+from .files import read_format_json, replace_folder
 from .grid import NDFGrid
 
 FORMAT_NAME = "tabulated-microfacet-material"
@@ -63,7 +65,7 @@ def observed_fraction(observed, chunk: int = 8192) -> np.ndarray:
 
 @dataclass
 class Material:
-    """A spatially varying tabulated microfacet material (method.md §2)."""
+    """A spatially varying tabulated microfacet material (docs/method.md §2)."""
 
     grid: NDFGrid
     ndf: np.ndarray                 # (K, n_theta, n_phi), normalised tables

@@ -15,8 +15,12 @@ HALF_PI = 0.5 * math.pi
 TWO_PI = 2.0 * math.pi
 INV_PI = 1.0 / math.pi
 
+#: Rec. 709 luminance of linear RGB: the one channel the NDF is fitted in (docs/method.md §5.3)
+#: and the weight of the diffuse/specular sampling mixture.
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
 #: Smallest index of refraction the Fresnel term accepts (F(1; η) → 0 as η → 1).
-ETA_MIN = 1.001
+ETA_FLOOR = 1.001
 
 #: The range fits search for η. Below about 1.2 the normalised Fresnel F̂ = F/F(1; η)
 #: rises by orders of magnitude towards grazing (F̂(0.2) ≈ 550 at η = 1.001), angles a
@@ -50,7 +54,7 @@ class NumpyOps:
 NP = NumpyOps()
 
 
-# -- the NDF grid (method.md §3) ---------------------------------------------------------
+# -- the NDF grid (docs/method.md §3) ---------------------------------------------------------
 def polar_angles(xp, x, y, z):
     """(θ, φ) of unit vectors, φ in [0, 2π). atan2 keeps θ accurate near the pole."""
     theta = xp.atan2(xp.sqrt(xp.maximum(x * x + y * y, 0.0)), z)
@@ -103,7 +107,7 @@ def bilinear_stencil(xp, fu, fv, n_theta, n_phi):
     return idx, w
 
 
-# -- Fresnel (method.md §2) --------------------------------------------------------------
+# -- Fresnel (docs/method.md §2) --------------------------------------------------------------
 def fresnel_dielectric(xp, cos_theta, eta):
     """Unpolarised Fresnel reflectance of a dielectric of real index ``eta`` ≥ 1, lit
     from outside at angle θ (Cook and Torrance 1982, eq. 8)."""
@@ -115,17 +119,17 @@ def fresnel_dielectric(xp, cos_theta, eta):
 
 
 def fresnel_normalised(xp, cos_theta, eta):
-    """F̂(cos θ_d; η) = F(cos θ_d; η) / F(1; η): 1 at normal incidence (method.md §2).
+    """F̂(cos θ_d; η) = F(cos θ_d; η) / F(1; η): 1 at normal incidence (docs/method.md §2).
 
-    η is clamped to :data:`ETA_MIN`. The rise towards grazing is largest as η → 1 and
+    η is clamped to :data:`ETA_FLOOR`. The rise towards grazing is largest as η → 1 and
     vanishes as η → ∞.
     """
-    eta = xp.maximum(eta, ETA_MIN)
+    eta = xp.maximum(eta, ETA_FLOOR)
     f0 = (eta - 1.0) / (eta + 1.0)
     return fresnel_dielectric(xp, cos_theta, eta) / (f0 * f0)
 
 
-# -- the BRDF (method.md §2) ----------------------------------------------------------
+# -- the BRDF (docs/method.md §2) ----------------------------------------------------------
 def specular_brdf(ks, fresnel_hat, ndf, sigma_i, sigma_o):
     """k_s F̂ D / (4 σ(i) σ(o)): the microfacet term, with G1(k) = (k·n)/σ(k) folded in."""
     return ks * fresnel_hat * ndf / (4.0 * sigma_i * sigma_o)
@@ -135,7 +139,7 @@ def diffuse_brdf(albedo):
     return albedo * INV_PI
 
 
-# -- Ward's (1992) anisotropic lobe (the baseline, method.md §7) ---------------------------
+# -- Ward's (1992) anisotropic lobe (the baseline, docs/method.md §7) ---------------------------
 def _ward_gaussian(xp, hx, hy, hz, alpha_u, alpha_v):
     """exp(−tan²θ_h (cos²φ_h/α_u² + sin²φ_h/α_v²)) / (π α_u α_v); h in the lobe's frame."""
     hz = xp.maximum(hz, 1e-9)

@@ -1,4 +1,4 @@
-"""Point-light radiometry of the rig (method.md §5, step 1), in the texel frame.
+"""Point-light radiometry of the rig (docs/method.md §5, step 1), in the texel frame.
 
 The sample is flat (n = +z), so the texel frame is the world frame and directions need
 no rotation. For a texel at X, light q at P_q with radiant intensity L_q and the camera
@@ -41,7 +41,7 @@ def radiance_from_brdf(f, intensity, wi, dist2) -> np.ndarray:
 
 
 def brdf_from_radiance(radiance, intensity, wi, dist2) -> np.ndarray:
-    """ρ_q = I_q · r² / (L_q (n·i_q)) (method.md §5, step 1); NaN where the light is
+    """ρ_q = I_q · r² / (L_q (n·i_q)) (docs/method.md §5, step 1); NaN where the light is
     at or below the horizon."""
     e = irradiance_factor(wi, dist2)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -1,4 +1,4 @@
-"""Closed-form reference rendering of a capture (method.md §4-5), in numpy.
+"""Closed-form reference rendering of a capture (docs/method.md §4-5), in numpy.
 
 Every image of a capture is rendered exactly as the model says: the ray through each
 pixel centre (:class:`~microfacet.capture.Camera`, CV convention) meets the sample plane
@@ -68,7 +68,7 @@ def radiance_chunks(manifest: Manifest, x, rows, cols, brdf_fn, chunk_evals: int
     """Radiance (k, P, 3) reflected towards the camera at points ``x`` (P, 3) of the
     sample plane, which lie in texels (``rows``, ``cols``), under the lights of
     ``manifest``, ``k`` images at a time so that about ``chunk_evals`` BRDF values are
-    live at once (closed form f L cos θ_i / r², method.md §5.1): yields (images,
+    live at once (closed form f L cos θ_i / r², docs/method.md §5.1): yields (images,
     radiance). ``brdf_fn`` as :func:`material_brdf_fn` returns."""
     wo = view_directions(manifest.camera.position, x)
     step = max(1, chunk_evals // max(len(x), 1))

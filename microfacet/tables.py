@@ -1,4 +1,4 @@
-"""What rendering needs beside the NDF itself (method.md §3): σ(k) tables and the
+"""What rendering needs beside the NDF itself (docs/method.md §3): σ(k) tables and the
 sampling distribution over bins. Derived from the NDF tables, never stored."""
 from __future__ import annotations
 

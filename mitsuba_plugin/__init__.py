@@ -1,4 +1,4 @@
-"""Mitsuba 3 plugin: the ``tabulated_microfacet`` BSDF of method.md §2-3.
+"""Mitsuba 3 plugin: the ``tabulated_microfacet`` BSDF of docs/method.md §2-3.
 
 Importing this package
 

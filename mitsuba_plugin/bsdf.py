@@ -1,4 +1,4 @@
-"""The ``tabulated_microfacet`` BSDF: method.md §2 with per-texel tabulated NDFs.
+"""The ``tabulated_microfacet`` BSDF: docs/method.md §2 with per-texel tabulated NDFs.
 
     f(x, i, o) = a_d(x)/π + k_s(x) F̂(i·h; η(x)) D_x(h) / (4 σ_x(i) σ_x(o))
 
@@ -91,7 +91,7 @@ class TabulatedMicrofacet(TexelMixtureBSDF):
         self._update_mixture()
 
     def _update_tables(self) -> None:
-        """σ tables and the sampling CDF, derived from the NDF tables (method.md §3)."""
+        """σ tables and the sampling CDF, derived from the NDF tables (docs/method.md §3)."""
         ndf = np.asarray(self.ndf.numpy(), dtype=np.float64)
         self.sigma = opaque_float(sigma_tables(self.grid, ndf, SIGMA_GRID))
         pmf = bin_masses(self.grid, ndf)

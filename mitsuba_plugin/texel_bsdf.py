@@ -14,10 +14,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from microfacet.ops import LUMINANCE
+
 Flags = mi.BSDFFlags
 GLOSSY = Flags.GlossyReflection | Flags.FrontSide | Flags.Anisotropic | Flags.SpatiallyVarying
 DIFFUSE = Flags.DiffuseReflection | Flags.FrontSide | Flags.SpatiallyVarying
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def opaque_float(values) -> mi.Float:

@@ -1,10 +1,10 @@
-"""The ``ward`` BSDF: the Ward (1992) baselines of method.md §7 with per-texel maps.
+"""The ``ward`` BSDF: the Ward (1992) baselines of docs/method.md §7 with per-texel maps.
 
     f(x, i, o) = a_d(x)/π + ρ_s(x) exp(−tan²θ_h (cos²φ_h/α_u² + sin²φ_h/α_v²))
                               / (4π α_u α_v √(cos θ_i cos θ_o))
 
 φ_h is measured from the shading tangent turned by the texel's angle ψ. The parameters
-come from a Ward parameter folder (:class:`fitter.baselines.WardMaps`, property
+come from a Ward parameter folder (:class:`microfacet.ward_maps.WardMaps`, property
 ``filename``), looked up at the nearest texel of uv exactly like ``tabulated_microfacet``.
 The lobe and the half-vector density are :mod:`microfacet.ops`' (``ward_specular``,
 ``ward_half_vector_density``), which :func:`fitter.baselines.ward_lobe` uses too. Sampling mixes cosine-weighted diffuse with Ward's half-vector sampling
@@ -22,6 +22,7 @@ import drjit as dr
 import mitsuba as mi
 
 from microfacet import ops
+from microfacet.ward_maps import WardMaps
 
 from .bsdf import DR
 from .texel_bsdf import TexelMixtureBSDF, opaque_float, specular_weight
@@ -34,7 +35,6 @@ class Ward(TexelMixtureBSDF):
 
     def __init__(self, props: mi.Properties):
         mi.BSDF.__init__(self, props)
-        from fitter.baselines import WardMaps  # numpy-only; keeps the plugin light
 
         if "filename" not in props:
             raise ValueError(f"{PLUGIN_NAME}: the 'filename' property (Ward parameter folder) is required")

@@ -1,7 +1,7 @@
-"""Calibration of the LED intensities L_q from a white diffuse reference (method.md §4).
+"""Calibration of the LED intensities L_q from a white diffuse reference (docs/method.md §4).
 
 A capture of a Lambertian target of known albedo a (Spectralon, a white tile) gives,
-through the inverse point-light formula of method.md §5.1 (microfacet.radiometry),
+through the inverse point-light formula of docs/method.md §5.1 (microfacet.radiometry),
 
     ρ_q(x) = I_q(x) ||P_q − x||² / (L_q^nominal (n·i_q))  =  g_q · a/π
 
@@ -20,7 +20,7 @@ import numpy as np
 
 from microfacet import radiometry
 from microfacet.capture import Manifest, radiance
-from microfacet.exr import FormatError
+from microfacet.errors import FormatError
 from microfacet.reference import plane_hits
 
 
@@ -82,7 +82,7 @@ def calibrate(folder, manifest: Manifest, albedo, led_count: int, level: int,
     measured = ~np.isnan(intensity[:, 0])
     mean = intensity[measured].mean(axis=0)
     return {
-        "method": "white diffuse reference (method.md §5.1 inverted for L_q)",
+        "method": "white diffuse reference (docs/method.md §5.1 inverted for L_q)",
         "reference_albedo": np.broadcast_to(np.asarray(albedo, float), (3,)).tolist(),
         "reference_capture": str(folder),
         "led_intensity_w_sr": [None if not m else v.tolist() for m, v in zip(measured, intensity)],

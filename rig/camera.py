@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from microfacet.capture import Camera, Sample
-from microfacet.exr import FormatError, read_channel
+from microfacet.errors import FormatError
+from microfacet.exr import read_channel
 
 from .errors import CameraError
 

@@ -1,4 +1,4 @@
-"""The rig description file (JSON or TOML) and the rig geometry of method.md §4.
+"""The rig description file (JSON or TOML) and the rig geometry of docs/method.md §4.
 
 World frame: the sample lies in z = 0 centred at the origin (microfacet.capture). The LED
 bar runs along world y at height ``leds.height_mm``; LED n sits at
@@ -11,7 +11,7 @@ X (GRBL ``MPos``). So
 is computed from the position the controller *reports*, never from the commanded one
 (they differ by step quantisation, and by anything that went wrong).
 
-File layout (all lengths in millimetres; see ``scenes/rig.json`` and the README)::
+File layout (all lengths in millimetres; see ``scenes/rig.json`` and docs/rig.md)::
 
     format = "microfacet-rig", version = 1, name
     leds:    count, pitch_mm, height_mm, level (0-255), nominal_intensity_w_sr (RGB at
@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from microfacet.capture import Camera, Sample
-from microfacet.exr import FormatError
+from microfacet.errors import FormatError
 
 FORMAT_NAME = "microfacet-rig"
 FORMAT_VERSION = 1
@@ -46,7 +46,7 @@ FORMAT_VERSION = 1
 #: The default rig description shipped with the project.
 DEFAULT_RIG = Path(__file__).resolve().parents[1] / "scenes" / "rig.json"
 
-#: Smallest angle between the view direction and the normal (method.md §4: the camera
+#: Smallest angle between the view direction and the normal (docs/method.md §4: the camera
 #: must be oblique, so that one texel's half vectors cover an off-centre patch).
 MIN_OBLIQUE_DEG = 10.0
 
@@ -248,7 +248,7 @@ class RigConfig:
             fail(f"[camera] elevation_deg must be in (0, 90) (got {C['elevation_deg']})")
         if 90 - C["elevation_deg"] < MIN_OBLIQUE_DEG:
             fail(f"[camera] the camera looks almost straight down (elevation "
-                 f"{C['elevation_deg']}°): method.md §4 needs an oblique view, at least "
+                 f"{C['elevation_deg']}°): docs/method.md §4 needs an oblique view, at least "
                  f"{MIN_OBLIQUE_DEG}° from the normal")
         if C["distance_mm"] <= 0:
             fail("[camera] distance_mm must be positive")

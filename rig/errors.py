@@ -48,3 +48,8 @@ class LedFault(RigError):
 
 class CameraError(RigError):
     """The camera backend failed to deliver an image."""
+
+
+class CameraSpecError(ValueError):
+    """The camera asked for cannot be built from the given ports (a usage error, found
+    before anything is captured)."""

@@ -1,4 +1,4 @@
-"""The LED-board driver (protocol in ``rig/README-section.md``; emulator in
+"""The LED-board driver (protocol in ``docs/rig.md``; emulator in
 :mod:`rig.emulator.led_sim`).
 
 One LED is lit at a time: :meth:`LedBoard.light` switches the others off (``O``),

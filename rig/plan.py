@@ -48,7 +48,7 @@ def serpentine(n_rows: int, row_items: list) -> list[tuple[int, object]]:
 
 
 def make_plan(rig: RigConfig) -> list[PlanEntry]:
-    """The capture plan of a rig (method.md §4: a 2D grid of light positions P_q)."""
+    """The capture plan of a rig (docs/method.md §4: a 2D grid of light positions P_q)."""
     positions = list(rig.gantry_positions())
     # Start from the end nearest home (0) so homing and the first move are short.
     if abs(positions[-1]) < abs(positions[0]):

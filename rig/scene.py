@@ -22,7 +22,7 @@ import mitsuba_plugin  # noqa: F401  (libLLVM, variant, tabulated_microfacet)
 import mitsuba as mi
 
 from microfacet.capture import Camera, Sample
-from microfacet.exr import FormatError
+from microfacet.errors import FormatError
 
 
 def _numbers(text: str, what: str, spec: str) -> list[float]:

@@ -1,4 +1,4 @@
-"""A capture run: plan → gantry, LEDs, camera → capture folder (method.md §4).
+"""A capture run: plan → gantry, LEDs, camera → capture folder (docs/method.md §4).
 
 The capture folder (microfacet.capture) gets
 
@@ -26,7 +26,8 @@ import numpy as np
 from tqdm import tqdm
 
 from microfacet.capture import CaptureImage, Manifest, radiance
-from microfacet.exr import FormatError, read_channel, write_exr
+from microfacet.errors import FormatError
+from microfacet.exr import read_channel, write_exr
 
 from .config import RigConfig
 from .plan import PlanEntry, make_plan, plan_digest

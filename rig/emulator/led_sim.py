@@ -1,4 +1,4 @@
-"""An emulated LED board (the line protocol of ``rig/README-section.md``).
+"""An emulated LED board (the line protocol of ``docs/rig.md``).
 
     banner        \\r\\nLEDB 1.0 ['$' for help]\\r\\n  (after a boot delay; all LEDs off)
     L<n> S<v>     LED n (0-based) to PWM level v (0..255; 0 = off)    → ok

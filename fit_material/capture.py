@@ -1,0 +1,62 @@
+"""``fit-material capture``: run the rig's capture plan into a capture folder."""
+from __future__ import annotations
+
+import sys
+import time
+
+import click
+
+from rig.capture import DEFAULT_GANTRY_URL, DEFAULT_LED_URL, run_capture
+
+from .options import rgb_option
+
+
+@click.command()
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--material", "-m", required=True, metavar="MAT_OR_SCENE",
+              help="material folder, RGL .bsdf file, Mitsuba BSDF .json/.xml, or "
+                   "diffuse[:ALBEDO] / roughconductor[:ALPHA]")
+@click.option("--rig", "rig_path", type=click.Path(dir_okay=False), default=None,
+              help="rig description (default: scenes/rig.json)")
+@click.option("--port", default=DEFAULT_GANTRY_URL, show_default=True,
+              help="gantry (GRBL) serial port or pyserial URL")
+@click.option("--led-port", default=DEFAULT_LED_URL, show_default=True,
+              help="LED-board serial port or pyserial URL")
+@click.option("--camera", default="sim", show_default=True,
+              help="'sim' (Mitsuba renders the emulated rig) or 'watch:FOLDER' (tethered camera)")
+@click.option("--resume", is_flag=True, help="continue an interrupted capture in OUT")
+@click.option("--reference", callback=rgb_option(0.0, 1.0, low_open=True), default=None, metavar="ALBEDO",
+              help="OUT is a capture of a white diffuse reference of this albedo: calibrate "
+                   "the LED intensities from it")
+@click.option("--calibration", type=click.Path(file_okay=False), default=None,
+              help="a calibrated reference capture whose LED intensities to use")
+@click.option("--quiet", "-q", is_flag=True, help="no progress bar")
+def capture(out, material, rig_path, port, led_port, camera, resume, reference, calibration, quiet):
+    """Capture OUT: step the gantry, light each LED, take an image, write the capture
+    folder (images + manifest.json) of docs/method.md §4."""
+    from rig.errors import CameraSpecError, LedFault, RigError
+    from rig.session import CaptureExists
+    t0 = time.monotonic()
+    try:
+        m = run_capture(out, material, rig_path, port, led_port, resume, camera, reference, calibration,
+                progress=not quiet)
+    except (CaptureExists, CameraSpecError) as e:
+        raise click.UsageError(str(e))
+    except LedFault as e:
+        click.echo(f"error: {e}", err=True)
+        click.echo("a changed rig file starts a new plan: capture into a new folder", err=True)
+        sys.exit(3)
+    except RigError as e:
+        click.echo(f"error: {e}", err=True)
+        click.echo(f"the images taken so far are kept; continue with: fit-material capture "
+                   f"{out} --material {material} --resume", err=True)
+        sys.exit(3)
+    except KeyboardInterrupt:
+        click.echo(f"\ninterrupted; continue with: fit-material capture {out} --material "
+                   f"{material} --resume", err=True)
+        sys.exit(130)
+    n = len(m.images)
+    dt = time.monotonic() - t0
+    cal = "calibrated" if "led_intensity_w_sr" in m.calibration else "nominal LED intensities"
+    click.echo(f"wrote {out}: {n} images ({m.camera.width} x {m.camera.height}), {cal}, "
+               f"{dt:.1f} s ({n / max(dt, 1e-9):.1f} images/s)")

@@ -1,0 +1,63 @@
+"""``fit-material fit CAPTURE -o MATERIAL``: from a capture folder to a material folder
+(:func:`fitter.pipeline.fit_capture`)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from fitter.pipeline import fit_capture
+from fitter.samples import summarize_exclusions
+from microfacet.grid import NDFGrid
+
+from .options import lobes_option
+
+
+@click.command()
+@click.argument("capture", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="material folder to write")
+@click.option("--work", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="checkpoint folder (default: .MATERIAL.work beside the output)")
+@click.option("--chunk", type=click.IntRange(min=1), default=4096, show_default=True,
+              help="texels fitted at once (memory ∝ chunk × images)")
+@click.option("--iterations", type=click.IntRange(min=1), default=30, show_default=True,
+              help="maximum σ/D fixed-point iterations (docs/method.md §5.5)")
+@click.option("--tol", type=float, default=1e-4, show_default=True,
+              help="stop when the mean relative change of the tables is below this")
+@lobes_option
+@click.option("--eta", type=click.FloatRange(min=1.0), default=None,
+              help="fix η instead of fitting it")
+@click.option("--pool-eta", is_flag=True,
+              help="one η for the whole sample (of one material): the median of a first per-texel search")
+@click.option("--grid", "grid_shape", type=(int, int), default=(32, 96), show_default=True,
+              metavar="NTHETA NPHI", help="NDF table layout")
+@click.option("--no-synthesis", is_flag=True, help="keep the partial NDFs (fallback in unobserved bins)")
+@click.option("--strict", is_flag=True, help="fail on any missing or corrupt image instead of excluding it")
+@click.option("--restart", is_flag=True, help="ignore existing checkpoints")
+@click.option("--keep-work", is_flag=True, help="keep the checkpoint folder after success")
+@click.option("--dictionary", "atoms", type=click.IntRange(min=1), default=None, metavar="K",
+              help="write K canonical NDFs with a per-texel index and rotation instead of one "
+                   "table per texel (for large samples: 7.9 GB of tables at 800² texels)")
+@click.option("-j", "--jobs", type=click.IntRange(min=-1), default=1, show_default=True,
+              help="chunks fitted at once, each in its own process (-1: one per core; "
+                   "memory × jobs; see --chunk for how many chunks there are)")
+def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_shape, no_synthesis,
+        strict, restart, keep_work, atoms, jobs):
+    """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
+    if pool_eta and eta is not None:
+        raise click.UsageError("--eta and --pool-eta exclude each other")
+    if jobs == 0:
+        raise click.BadParameter("expected a number of processes ≥ 1, or -1 for one per core",
+                                 param_hint="--jobs")
+    r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
+                    eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
+                    strict=strict, restart=restart, keep_work=keep_work, jobs=jobs, dictionary=atoms)
+    for line in summarize_exclusions(r.exclusions):
+        click.echo(f"warning: {line}", err=True)
+    mat = r.material
+    click.echo(f"wrote {out}: {mat.width}x{mat.height} texels, mean coverage {mat.coverage.mean():.1%}, "
+               f"{mat.provenance['iterations']} iterations, {' + '.join(mat.provenance['stages'])}")
+    if "dictionary" in mat.provenance:
+        d = mat.provenance["dictionary"]
+        click.echo(f"dictionary: {d['atoms']} canonical NDFs, relative error {d['relative_error']:.1%}")

@@ -1,0 +1,108 @@
+"""``fit-material roundtrip GT -o DIR`` and ``fit-material demo [-o DIR]``.
+
+The round trip (:mod:`material_roundtrip`): simulated capture of a known ground truth, the
+fit, the analytic baselines, held-out lights and novel views, and a report in DIR
+(index.html, report.json, figures/). ``demo`` runs it on the embedded default ground
+truth (``scenes/default_gt.json``, a procedural anisotropic satin) with settings sized
+for a few minutes on two cores, and prints the summary table.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+from material_roundtrip.config import DEFAULT_GT, DEMO_RIG, DEMO_TEXELS, RoundTripConfig
+from material_roundtrip.report import format_table, noise_floor_line
+from material_roundtrip.run import run_roundtrip
+
+from .options import lobes_option
+
+
+def _common(f):
+    opts = [
+        click.option("--geometry", type=click.Choice(["rig", "reference"]), default="rig", show_default=True,
+                     help="capture geometry: the rig file's, or the fitter's reference geometry "
+                          "(a 1 cm sample under 20 x 20 lights)"),
+        click.option("--rig", type=click.Path(dir_okay=False), default=None,
+                     help="rig description file (default scenes/rig.json)"),
+        click.option("--capture", type=click.Choice(["mitsuba", "closed-form"]), default="mitsuba",
+                     show_default=True, help="simulate the capture with Mitsuba through the rig's simulated camera "
+                                             "or in closed form (exact, numpy)"),
+        click.option("--noise", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+                     help="relative sensor noise of the simulated capture"),
+        lobes_option,
+        click.option("--pool-eta/--per-texel-eta", default=None,
+                     help="one η for the whole sample (fit --pool-eta; for samples of one material) or "
+                          "one per texel  [default: per texel; the demo pools]"),
+        click.option("--dictionary", type=click.IntRange(min=1), default=None, metavar="K",
+                     help="fit --dictionary K: evaluate the fit written as K canonical NDFs"),
+        click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
+                     help="hold out every k-th light from the fit"),
+        click.option("--resolution", type=click.IntRange(min=8), default=128, show_default=True,
+                     help="novel-view image size (pixels)"),
+        click.option("--spp", type=click.IntRange(min=1), default=256, show_default=True,
+                     help="samples per pixel of each method's novel views"),
+        click.option("--reference-spp", type=click.IntRange(min=1), default=1024, show_default=True,
+                     help="samples per pixel of the ground truth's novel views (the reference)"),
+        click.option("--no-render", is_flag=True, help="skip the Mitsuba novel views"),
+        click.option("--quiet", is_flag=True, help="no progress output"),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def _config(geometry, rig, capture, noise, lobes, pool_eta, dictionary, heldout_every, resolution, spp,
+            reference_spp, no_render, quiet, **extra) -> RoundTripConfig:
+    """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
+    return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, lobes=lobes,
+                           pool_eta=bool(pool_eta), dictionary=dictionary,
+                           heldout_every=heldout_every, resolution=resolution, spp=spp,
+                           reference_spp=reference_spp,
+                           render=not no_render, progress=not quiet, **extra)
+
+
+def _run(gt, out, config: RoundTripConfig) -> dict:
+    t0 = time.perf_counter()
+    summary = run_roundtrip(gt, out, config)
+    click.echo("")
+    click.echo(f"PSNR (dB) against the ground truth ({summary['ground_truth_name']}):")
+    click.echo(format_table(summary["psnr_table"]))
+    if noise_floor_line(summary):
+        click.echo(noise_floor_line(summary))
+    click.echo("")
+    click.echo(f"report: {Path(out) / 'index.html'}  ({time.perf_counter() - t0:.0f} s)")
+    return summary
+
+
+@click.command()
+@click.argument("gt", type=click.Path(exists=True))
+@click.option("-o", "--output", "out", required=True, type=click.Path(file_okay=False),
+              help="output folder for the capture, the fits and the report")
+@click.option("--texels", type=(int, int), default=None, metavar="W H",
+              help="texel grid (for a Mitsuba BSDF ground truth; default: the rig's)")
+@_common
+def roundtrip(gt, out, texels, **opts):
+    """Capture GT in simulation, fit it, compare with the baselines and write a report.
+
+    GT is a material folder, a material recipe (.json, as scenes/default_gt.json), a
+    Mitsuba BSDF file such as an RGL measured material (.bsdf, rendered with Mitsuba's
+    `measured`) or a Mitsuba XML file holding one <bsdf>.
+    """
+    _run(gt, out, _config(**opts, texels=tuple(texels) if texels else None))
+
+
+@click.command()
+@click.option("-o", "--output", "out", default="out/demo", show_default=True,
+              type=click.Path(file_okay=False))
+@_common
+def demo(out, **opts):
+    """The round trip on the embedded default ground truth (a procedural anisotropic
+    satin, scenes/default_gt.json), sized for a few minutes on 2 cores. The satin is one
+    material at every orientation, so its fit pools η unless --per-texel-eta is given."""
+    if opts["pool_eta"] is None:
+        opts["pool_eta"] = True
+    _run(str(DEFAULT_GT), out, _config(**opts, texels=DEMO_TEXELS,
+                                       rig_overrides=DEMO_RIG if opts["rig"] is None else {}))

@@ -1,0 +1,316 @@
+"""The fit pipeline: from a capture folder to a material folder (``fit-material fit``).
+
+Pipeline (docs/method.md §5-6): per chunk of texels, BRDF samples from the images
+(:func:`fitter.samples.extract_samples`) and the partial fit
+(:class:`fitter.partial.PartialNDFFit`); then, unless ``--no-synthesis`` is given,
+synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.partial.refit`
+redoes σ, the observed bins, k_s and η with the completed tables (docs/method.md §5.5).
+:func:`fit_capture` runs it; ``fit-material fit`` is its command line.
+
+With ``--pool-eta`` (for a sample of one material, whatever its orientation pattern), a
+first pass searches η per texel and the whole fit then holds their median
+(:func:`pooled_eta`): with one view, a texel's NDF and Fresnel rise are confounded bin by
+bin, so its own η is fixed only by the shape prior and scatters (to the ends of the
+search range where the camera hides part of a lobe), while their median is stable.
+
+Resumable: each chunk's result is a checkpoint file in the work folder (``--work``, by
+default ``.<MATERIAL>.work`` beside the output); a rerun with the same capture and
+options skips finished chunks. The work folder is removed after a successful run unless
+``--keep-work``.
+
+Parallel: ``--jobs N`` fits N chunks at once, each in a worker process (spawned, BLAS
+limited to one thread each), which write the same checkpoints; memory grows with N.
+
+Large samples: each stage's per-texel tables and masks are gathered from the
+checkpoints into .npy memory maps in the work folder, and synthesis keeps its outputs
+there (resuming from them). ``--dictionary K`` writes K canonical NDFs with a per-texel
+index and rotation instead of one table per texel (7.9 GB of tables at 800² texels).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+import numpy as np
+
+from microfacet.capture import Manifest
+from microfacet.files import write_npz_atomic
+from microfacet.grid import DEFAULT_GRID, NDFGrid
+from microfacet.material import Material, observed_fraction
+
+from . import heap
+from .partial import PartialNDFFit, refit
+from .samples import extract_samples, merge_exclusions, summarize_exclusions
+
+#: The documented fallback in unobserved bins (docs/fitting.md, "The shape prior").
+FALLBACK = ("unobserved bins hold the per-texel fitted sum of sheared anisotropic GGX "
+            "lobes (fitter.partial, docs/method.md §5 prior), normalised with the observed bins")
+
+_ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "history")
+
+
+def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
+    h = hashlib.sha256(json.dumps(manifest.to_json(), sort_keys=True).encode())
+    h.update(json.dumps(options, sort_keys=True).encode())
+    h.update(str(capture.resolve()).encode())
+    return h.hexdigest()[:16]
+
+
+def _prepare_work(work: Path, key: str, restart: bool) -> None:
+    """Use ``work`` for checkpoints; stale ones (other capture or options) are removed."""
+    meta = work / "work.json"
+    if work.exists() and (restart or not meta.is_file()
+                          or json.loads(meta.read_text()).get("key") != key):
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    if not meta.is_file():
+        meta.write_text(json.dumps({"key": key}) + "\n")
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """One chunk of texels of a stage, with everything a worker process needs to fit it
+    and write its checkpoint (so it pickles: no closures)."""
+
+    stage: str
+    capture: Path
+    manifest: Manifest
+    texels: slice
+    checkpoint: Path
+    grid: NDFGrid
+    options: dict                        # PartialNDFFit / refit keyword arguments
+    strict: bool
+    completed: np.ndarray | None = None  # refit: the chunk's completed tables
+
+
+def _fit_chunk(c: _Chunk) -> Path:
+    """Samples, fit (partial, or refit of ``c.completed``) and checkpoint of one chunk."""
+    samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
+    fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
+           else refit(samples, c.completed, c.grid, **c.options))
+    write_npz_atomic(c.checkpoint, **{k: getattr(fit, f"{k}_") for k in _ARRAYS},
+                     exclusions=np.array(json.dumps(samples.exclusions)))
+    return c.checkpoint
+
+
+_THREAD_LIMIT = None     # a worker's BLAS limit, held for the worker's lifetime
+
+
+def _worker_init(keep_heap: bool) -> None:
+    """A worker fits one chunk at a time on one core: its BLAS calls stay single-threaded
+    (``jobs`` workers already use ``jobs`` cores), and it keeps freed memory as its parent
+    does (fitter.heap)."""
+    global _THREAD_LIMIT
+    from threadpoolctl import threadpool_limits
+    _THREAD_LIMIT = threadpool_limits(limits=1)
+    if keep_heap:
+        heap.keep_freed_memory()
+
+
+def cpu_count() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                   # not on Linux
+        return os.cpu_count() or 1
+
+
+def _fit_chunks(chunks: list[_Chunk], jobs: int, bar) -> None:
+    """Fit ``chunks`` in this process (``jobs`` 1) or in ``jobs`` worker processes; on an
+    error the chunks not started are cancelled and the error is raised here."""
+    if jobs <= 1 or len(chunks) <= 1:
+        for c in chunks:
+            _fit_chunk(c)
+            bar.update()
+        return
+    # spawn, not fork: the parent may hold BLAS or LLVM threads, which a fork would copy mid-state
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)), mp_context=mp.get_context("spawn"),
+                               initializer=_worker_init, initargs=(heap.is_kept(),))
+    try:
+        for done in as_completed([pool.submit(_fit_chunk, c) for c in chunks]):
+            done.result()
+            bar.update()
+    except BrokenProcessPool as e:
+        raise click.ClickException(
+            f"a worker process of the {chunks[0].stage} stage died ({e}); out of memory? Each of the "
+            f"{jobs} workers holds one chunk: rerun with fewer --jobs or a smaller --chunk (the "
+            f"chunks already fitted are kept in {chunks[0].checkpoint.parent})") from e
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict, jobs=1,
+                progress=True, completed=None):
+    """Fit every chunk of texels of ``stage`` that has no checkpoint yet (``jobs`` at a
+    time), then return the concatenated arrays of all chunks and the merged exclusion
+    report. A checkpoint is named by its texel range, so one written with another
+    ``chunk`` is never mistaken for this one's."""
+    from tqdm import tqdm
+    chunks = [_Chunk(stage, capture, manifest, slice(a, min(a + chunk, n)),
+                     work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, options, strict,
+                     None if completed is None else completed[a:a + chunk])
+              for a in range(0, n, chunk)]
+    todo = [c for c in chunks if not c.checkpoint.is_file()]
+    with tqdm(total=len(chunks), initial=len(chunks) - len(todo), unit="chunk", disable=not progress,
+              desc=f"{stage} ({len(chunks)} chunks of ≤{chunk} texels, {max(1, min(jobs, len(todo)))} "
+                   f"at a time)") as bar:
+        _fit_chunks(todo, jobs, bar)
+    return _gather(stage, chunks, work, n)
+
+
+#: Per-texel arrays of a stage's result that are gathered into .npy memory maps in the
+#: work folder (T × 3072 values each: 7.9 GB of tables at the paper's 800² texels).
+_MAPPED = ("tables", "observed")
+
+
+def _gather(stage, chunks, work, n):
+    """The stage's result from its checkpoints, chunk by chunk: tables and masks as
+    memory maps in ``work``, the rest in memory; and the merged exclusion report."""
+    out, small, hist, exclusions = {}, {k: [] for k in _ARRAYS if k not in _MAPPED + ("history",)}, [], {}
+    for c in chunks:
+        with np.load(c.checkpoint, allow_pickle=False) as z:
+            for k in _MAPPED:
+                if k not in out:
+                    out[k] = np.lib.format.open_memmap(work / f"{stage}.{k}.npy", mode="w+",
+                                                       dtype=z[k].dtype, shape=(n,) + z[k].shape[1:])
+                out[k][c.texels] = z[k]
+            for k in small:
+                small[k].append(z[k])
+            hist.append(z["history"])
+            exclusions = merge_exclusions(exclusions, json.loads(str(z["exclusions"])))
+    out.update({k: np.concatenate(v) for k, v in small.items()})
+    m = max(len(h) for h in hist)
+    out["history"] = np.mean([np.pad(h, (0, m - len(h))) for h in hist], axis=0)
+    return out, exclusions
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit_capture` returns: the saved ``material``, the ``partial`` one of
+    the partial fit (before synthesis, not saved), the merged image ``exclusions`` and
+    ``stats`` (``iterations`` of the partial fit; ``synthesis``: its statistics;
+    ``pooled_eta`` with ``pool_eta``)."""
+
+    material: Material
+    partial: Material
+    exclusions: dict
+    stats: dict
+
+
+def pooled_eta(eta, ok) -> float:
+    """One η for a sample of one material: the median of the per-texel η of the fitted
+    texels ``ok``, taken in log(η − 1), the scale of the η search
+    (:func:`fitter.partial.eta_candidates`)."""
+    e = np.asarray(eta, np.float64)[np.asarray(ok, bool)]
+    if e.size == 0:
+        raise ValueError("no texel could be fitted, so there is no η to pool")
+    return float(1.0 + np.exp(np.median(np.log(np.maximum(e - 1.0, 1e-9)))))
+
+
+def _texel_maps(res, w, h, confidence=None) -> dict:
+    """k_s, η, albedo (of a stage's result) and synthesis ``confidence`` as the
+    material's (H, W) maps."""
+    return dict(ks=np.maximum(res["ks"], 0.0).reshape(h, w, 3), eta=np.maximum(res["eta"], 1.0).reshape(h, w),
+                albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3),
+                confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w))
+
+
+def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=None) -> Material:
+    """One table per texel (index = texel number, rotation 0), with its masks."""
+    return Material(
+        grid=grid, ndf=res["tables"], ndf_index=np.arange(w * h).reshape(h, w), rotation=0.0,
+        **_texel_maps(res, w, h, confidence), observed=np.asarray(res["observed"], bool),
+        synthesized=synthesized, provenance=provenance or {})
+
+
+def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=None,
+                         progress=True) -> Material:
+    """``atoms`` canonical NDFs with a per-texel index and rotation (docs/method.md §6's
+    compact output; :func:`fitter.synthesis.to_dictionary`). The per-bin masks do not
+    survive the compression; each texel's coverage (fraction of bins observed) does,
+    and the dictionary's relative error against the tables goes to the provenance."""
+    from .synthesis import dictionary_error, to_dictionary
+
+    canonical, index, rotation = to_dictionary(grid, res["tables"], n_atoms=atoms, progress=progress)
+    err = dictionary_error(grid, res["tables"], canonical, index, rotation)
+    return Material(
+        grid=grid, ndf=canonical, ndf_index=index.reshape(h, w), rotation=rotation.reshape(h, w),
+        **_texel_maps(res, w, h, confidence), coverage=observed_fraction(res["observed"]).reshape(h, w),
+        provenance={**(provenance or {}), "dictionary": {"atoms": len(canonical), "relative_error": err}})
+
+
+def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int = 30, tol: float = 1e-4,
+                lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
+                pool_eta: bool = False, synthesis: bool = True, strict: bool = False,
+                restart: bool = False, keep_work: bool = False, jobs: int = 1,
+                dictionary: int | None = None, progress: bool = True) -> FitResult:
+    """The pipeline of the module docstring on the capture folder ``capture``; writes the
+    material folder ``out`` (checkpoints in ``work``, default ``.OUT.work`` beside it).
+    ``eta`` fixes η; ``pool_eta`` fixes it to :func:`pooled_eta` of a first per-texel pass.
+    ``jobs`` chunks are fitted at once, each in its own process (−1: one per core). The
+    chunks are the same whatever ``jobs`` is, and so is the result (the fit's stopping
+    test is per chunk, so ``chunk`` itself moves results within ``tol``). ``dictionary``:
+    write that many canonical NDFs with a per-texel index and rotation instead of one
+    table per texel (:func:`_dictionary_material`)."""
+    if pool_eta and eta is not None:
+        raise ValueError("give either a fixed eta or pool_eta, not both")
+    if jobs == -1:
+        jobs = cpu_count()
+    if jobs < 1:
+        raise ValueError(f"jobs must be ≥ 1 or −1 (one per core), got {jobs}")
+    capture, out = Path(capture), Path(out)
+    manifest = Manifest.load(capture)
+    w, h = manifest.sample.texels
+    n = w * h
+    options = {"iterations": iterations, "tol": tol, "lobes": lobes, "eta": eta,
+               "pool_eta": pool_eta, "grid": grid.to_json(), "strict": strict}
+    work = Path(work) if work else out.parent / f".{out.name}.work"
+    _prepare_work(work, _work_key(capture, manifest, options), restart)
+    kw = dict(n_iter=iterations, tol=tol, n_lobes=lobes, eta=eta, chunk=chunk)
+
+    def run(stage, completed=None):
+        return _run_chunks(stage, capture, manifest, work, n, chunk, grid, dict(kw), strict, jobs,
+                           progress, completed)
+
+    stats = {}
+    if pool_eta:
+        search, _ = run("eta-search")
+        kw["eta"] = options["pooled_eta"] = stats["pooled_eta"] = pooled_eta(search["eta"], search["ok"])
+    first, exclusions = run("fit")
+    stats["iterations"] = len(first["history"])
+    partial = _material(grid, first, w, h, provenance={"stage": "partial", "capture": str(capture)})
+    res, synthesized, confidence, stages = first, None, None, ["partial fit"]
+    if synthesis:
+        from .synthesis import synthesize
+
+        result = synthesize(grid, first["tables"], first["observed"], progress=progress,
+                            workdir=work / "synthesis")          # memory maps; resumable
+        completed = np.asarray(result.tables, np.float32).reshape(n, *grid.shape)
+        synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
+        confidence = result.confidence
+        stats["synthesis"] = result.stats
+        res, _ = run("refit", completed)
+        stages += ["synthesis", "refit"]
+    provenance = {
+        "source": "fit-material fit", "capture": str(capture), "stages": stages,
+        "options": options, "fallback": None if synthesis else FALLBACK,
+        "iterations": len(res["history"]),
+        "history": [float(x) for x in res["history"]],
+        "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
+        "exclusions": summarize_exclusions(exclusions)}
+    if dictionary:
+        mat = _dictionary_material(grid, res, w, h, dictionary, confidence, provenance, progress)
+    else:
+        mat = _material(grid, res, w, h, synthesized, confidence, provenance)
+    mat.save(out)
+    if not keep_work:      # the returned arrays may map files in it; POSIX keeps them readable
+        shutil.rmtree(work, ignore_errors=True)
+    return FitResult(mat, partial, exclusions, stats)

@@ -1,0 +1,142 @@
+"""The round trip's capture: the rig's light positions, split into the lights the fit
+sees and held-out ones, and the fit's images simulated in closed form (numpy, exact,
+:mod:`microfacet.reference`) or with Mitsuba through the rig's simulated camera. A
+finished capture of the same inputs is reused."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from microfacet.capture import CaptureImage, Manifest
+from microfacet.errors import FormatError
+
+from .config import RoundTripConfig
+from .ground_truth import GroundTruth
+
+
+def rig_manifest(config: RoundTripConfig, texels=None) -> Manifest:
+    """Every light position of the rig's plan (no images yet), from the rig file."""
+    from rig.config import RigConfig
+    from rig.plan import make_plan
+
+    rig = RigConfig.load(config.rig)
+    over = {k: dict(v) for k, v in config.rig_overrides.items()}
+    if texels is not None:
+        over.setdefault("sample", {})["texels"] = list(texels)
+    if over:
+        rig = rig.with_overrides(**over)
+    images = [CaptureImage(file=e.file, led=e.led, gantry_mm=e.gantry_mm,
+                           light_position=rig.light_position(e.gantry_mm, e.led),
+                           intensity=rig.nominal_intensity(), exposure_s=e.exposure_s)
+              for e in make_plan(rig)]
+    return Manifest(camera=rig.camera(), sample=rig.sample(), images=images, rig=rig.to_json(),
+                    provenance={"source": "material_roundtrip.capture.rig_manifest"})
+
+
+def capture_manifest(config: RoundTripConfig, texels=None) -> Manifest:
+    """The capture geometry: the rig's (``geometry="rig"``, :func:`rig_manifest`) or the
+    fitter's reference geometry (``"reference"``: :func:`microfacet.reference.test_manifest`,
+    a 1 cm sample under a 20 × 20 grid of lights 4 cm above it, camera at 45°)."""
+    if config.geometry == "rig":
+        return rig_manifest(config, texels)
+    if config.geometry == "reference":
+        from microfacet.reference import test_manifest
+        return test_manifest(texels=tuple(texels or (8, 8)), lights=(20, 20))
+    raise ValueError(f"unknown capture geometry {config.geometry!r} (rig or reference)")
+
+
+def split_lights(manifest: Manifest, every: int) -> tuple[Manifest, Manifest]:
+    """(fit, held-out): every ``every``-th image (offset to the middle) is held out."""
+    if every < 2:
+        raise ValueError(f"heldout_every must be at least 2, got {every}")
+    off = every // 2
+    held = [im for k, im in enumerate(manifest.images) if k % every == off]
+    fit = [im for k, im in enumerate(manifest.images) if k % every != off]
+
+    def sub(ims):
+        return Manifest(manifest.camera, manifest.sample, list(ims), dict(manifest.calibration),
+                        dict(manifest.rig), dict(manifest.provenance))
+    return sub(fit), sub(held)
+
+
+def closed_form_capture(folder, manifest: Manifest, gt: GroundTruth, noise: float = 0.0,
+                        seed: int = 0, chunk_pixels: int = 1 << 21) -> Path:
+    """Write an ideal capture of ``gt`` (no rendering: the exact model of docs/method.md §5.1,
+    :func:`microfacet.reference.write_reference_capture`); Mitsuba BSDFs are evaluated
+    with Mitsuba at the same pixel-centre rays."""
+    from microfacet.reference import write_reference_capture
+
+    if gt.material is not None:
+        return write_reference_capture(folder, manifest, gt.material, noise=noise, seed=seed)
+    return write_reference_capture(folder, manifest, noise=noise, seed=seed, brdf_fn=gt.brdf,
+                                   provenance={"source": "material_roundtrip.capture.closed_form_capture",
+                                               "ground_truth": gt.source},
+                                   chunk_pixels=chunk_pixels)
+
+
+def mitsuba_capture(folder, manifest: Manifest, gt: GroundTruth, config: RoundTripConfig) -> Path:
+    """Simulate the capture with Mitsuba through the rig's simulated camera."""
+    import mitsuba_plugin  # noqa: F401  (the variant and tabulated_microfacet)
+    try:
+        from rig.simulate import simulate_capture
+    except ImportError as e:
+        raise RuntimeError("the rig's Mitsuba capture (rig.simulate) is not available; "
+                           "use --capture closed-form") from e
+    return simulate_capture(folder, manifest, gt.bsdf_dict(), progress=config.progress)
+
+
+def capture_key(gt: GroundTruth, manifest: Manifest, config: RoundTripConfig) -> str:
+    """Fingerprint of what a capture depends on: the ground truth, the lights, the
+    camera and the simulation settings."""
+    import hashlib
+
+    h = hashlib.sha256()
+    if gt.material is not None:
+        for a in (gt.material.ndf, gt.material.ndf_index, gt.material.rotation, gt.material.ks,
+                  gt.material.eta, gt.material.albedo):
+            h.update(np.ascontiguousarray(a).tobytes())
+    else:
+        h.update(repr(gt.mitsuba if isinstance(gt.mitsuba, dict) else gt.source).encode())
+    h.update(json.dumps([manifest.camera.to_json(), [im.to_json() for im in manifest.images],
+                         list(manifest.sample.texels), list(manifest.sample.size),
+                         config.capture, config.noise, config.seed], sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def _prepare_capture_folder(folder: Path, key: str) -> bool:
+    """True if ``folder`` holds a finished capture with this key (reuse it); a capture
+    made from anything else is removed, so no stale image is ever mixed in."""
+    import shutil
+
+    try:
+        old = Manifest.load(folder)
+    except FormatError:
+        old = None
+    if old is not None and old.provenance.get("roundtrip_key") == key:
+        return all((folder / im.file).is_file() for im in old.images)
+    marker = folder / ".roundtrip_key"
+    if folder.exists() and not (marker.is_file() and marker.read_text() == key):
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    marker.write_text(key)      # an interrupted capture with this key may resume
+    return False
+
+
+def simulate_capture(folder: Path, manifest: Manifest, gt: GroundTruth, config: RoundTripConfig) -> Path:
+    """The capture of ``gt`` under the lights of ``manifest`` in ``folder`` as ``config``
+    says (``capture``: "mitsuba" or "closed-form"), unless a finished one of the same
+    inputs is there already."""
+    key = capture_key(gt, manifest, config)
+    manifest.provenance["roundtrip_key"] = key
+    if _prepare_capture_folder(folder, key):
+        return folder
+    if config.capture == "mitsuba":
+        if config.noise > 0:
+            raise ValueError("sensor noise is simulated by the closed-form capture only "
+                             "(use capture='closed-form' with noise)")
+        return mitsuba_capture(folder, manifest, gt, config)
+    if config.capture == "closed-form":
+        return closed_form_capture(folder, manifest, gt, config.noise, config.seed)
+    raise ValueError(f"unknown capture mode {config.capture!r}")

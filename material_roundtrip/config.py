@@ -1,0 +1,49 @@
+"""What a round trip does (:class:`RoundTripConfig`), where its inputs live, and the demo's
+settings."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from fitter.baselines import BASELINES
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+DEFAULT_GT = SCENES / "default_gt.json"
+RGL_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "rgl"
+
+FIT = "tabulated"                  # our fitted model's name in tables and figures
+GT = "ground truth"
+LABELS = {"ward_iso": "Ward iso", "ward_aniso": "Ward aniso", "ggx_aniso": "GGX aniso"}
+
+#: The demo's rig: the default rig with a coarser gantry step and a smaller camera, and
+#: the demo's texel grid, so capture + fit + renders take a few minutes on 2 cores.
+DEMO_RIG = {"gantry": {"step_mm": 10.0}, "camera": {"width": 192, "height": 144}}
+DEMO_TEXELS = (24, 24)
+
+
+@dataclass
+class RoundTripConfig:
+    """What the round trip does; the defaults are the ``roundtrip`` command's."""
+
+    geometry: str = "rig"                  # "rig" (the rig file) or "reference" (see capture_manifest)
+    rig: str | None = None                 # rig file (default scenes/rig.json)
+    rig_overrides: dict = field(default_factory=dict)   # e.g. {"gantry": {"step_mm": 10}}
+    texels: tuple[int, int] | None = None  # texel grid for BSDF ground truths
+    heldout_every: int = 5                 # every k-th image is held out
+    capture: str = "mitsuba"               # the rig's simulated camera, or "closed-form" (numpy)
+    noise: float = 0.0                     # relative sensor noise of the capture
+    lobes: int | str = "auto"              # GGX lobes of the fitter's shape prior (fit --lobes)
+    pool_eta: bool = False                 # one η for the sample (fit --pool-eta)
+    dictionary: int | None = None          # fit --dictionary K: K canonical NDFs, index and rotation
+    baselines: tuple[str, ...] = tuple(BASELINES)
+    views: tuple = None                    # default: novel_views.VIEWS
+    resolution: int = 128
+    spp: int = 256                         # samples per pixel of each method's views
+    reference_spp: int = 1024              # of the ground truth's views (own seed)
+    render: bool = True
+    ndf_texels: int = 3
+    progress: bool = True
+    seed: int = 0
+
+    def to_json(self) -> dict:
+        return asdict(self)

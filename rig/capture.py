@@ -1,0 +1,98 @@
+"""A capture as one function: the rig file, the two controllers, the camera and the session
+(:func:`run_capture`); ``fit-material capture`` is its command line."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from microfacet.errors import FormatError
+
+from .errors import CameraSpecError
+
+DEFAULT_GANTRY_URL = "sim://grbl"
+DEFAULT_LED_URL = "sim://leds"
+
+
+def _world_of(url: str) -> str | None:
+    """The emulated world a sim:// URL acts on (None for a real port)."""
+    if not url.startswith("sim://"):
+        return None
+    from .emulator.protocol_sim import parse_url
+    return parse_url(url)[1].get("world", "default")
+
+
+def build_camera(spec: str, rig, material, gantry_url: str, led_url: str):
+    """The camera backend of ``spec`` (``sim`` or ``watch:FOLDER``)."""
+    from .camera import FolderWatcherCamera, SimulatedCamera
+    if spec == "sim":
+        worlds = {_world_of(gantry_url), _world_of(led_url)}
+        if None in worlds or len(worlds) != 1:
+            raise CameraSpecError("the simulated camera needs both the gantry and the LED port to be "
+                                  "sim:// emulators of the same world (world=…)")
+        from .emulator import world
+        return SimulatedCamera(rig, material, world(worlds.pop()))
+    if spec.startswith("watch:"):
+        return FolderWatcherCamera(spec[len("watch:"):], rig.camera())
+    raise CameraSpecError(f"camera: expected 'sim' or 'watch:FOLDER', got {spec!r}")
+
+
+def run_capture(out, material, rig_path=None, port=DEFAULT_GANTRY_URL, led_port=DEFAULT_LED_URL,
+                resume=False, camera="sim", reference=None, calibration=None, progress=True,
+                on_image=None):
+    """Capture into the folder ``out`` (docs/method.md §4) and return its manifest.
+
+    Parameters
+    ----------
+    out : path
+        The capture folder to write (or to continue, with ``resume``).
+    material : str
+        What the simulated camera renders: a material folder, an RGL ``.bsdf``, a Mitsuba
+        BSDF ``.json``/``.xml`` or a shorthand (``diffuse:0.5``).
+    rig_path : path, optional
+        The rig file (default ``scenes/rig.json``).
+    port, led_port : str
+        The gantry and LED-board ports: device paths or pyserial URLs (``sim://`` for the
+        emulators).
+    resume : bool
+        Keep the images already taken and take the rest.
+    camera : str
+        ``"sim"`` (Mitsuba renders the emulated rig) or ``"watch:FOLDER"``.
+    reference : float or (r, g, b), optional
+        ``out`` is a white reference of this albedo: calibrate the LEDs from it.
+    calibration : path, optional
+        A calibrated reference capture whose LED intensities this capture uses.
+    """
+    from microfacet.capture import Manifest
+
+    from .calibration import calibrate, intensities_from_calibration
+    from .config import RigConfig
+    from .grbl import GrblGantry
+    from .leds import LedBoard
+    from .session import CaptureSession, apply_calibration
+
+    rig = RigConfig.load(rig_path)
+    led_intensity, cal = None, None
+    if calibration is not None:
+        cal = Manifest.load(calibration).calibration
+        if "led_intensity_w_sr" not in cal:
+            raise FormatError(Path(calibration) / "manifest.json",
+                              "has no LED calibration (capture a white reference with --reference)")
+        try:
+            led_intensity, missing = intensities_from_calibration(cal, rig.led_count)
+        except ValueError as e:
+            raise FormatError(Path(calibration) / "manifest.json", str(e))
+        lacking = [n for n in rig.active_leds() if n in missing]
+        if lacking:
+            raise FormatError(Path(calibration) / "manifest.json",
+                              f"the calibration has no intensity for LED(s) {lacking}")
+    backend = build_camera(camera, rig, material, port, led_port)
+    gantry = GrblGantry.from_rig(port, rig.gantry)
+    leds = LedBoard.from_rig(led_port, rig.leds, rig.gantry)
+    session = CaptureSession(out, rig, backend, gantry, leds, material=str(material),
+                             led_intensity=led_intensity, calibration=cal,
+                             ports={"gantry": port, "leds": led_port, "camera": camera},
+                             progress=progress, on_image=on_image)
+    manifest = session.run(resume=resume)
+    if reference is not None:
+        cal = calibrate(out, manifest, reference, rig.led_count, rig.leds["level"])
+        manifest = apply_calibration(out, cal, rig.led_count, rig.leds["level"])
+    return manifest

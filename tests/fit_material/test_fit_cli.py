@@ -1,0 +1,228 @@
+"""``fit-material fit CAPTURE -o MATERIAL`` (fitter.pipeline): end to end on an ideal
+capture, resumable checkpoints, the synthesis hook, clear errors."""
+from __future__ import annotations
+
+import shutil
+import sys
+import types
+
+import numpy as np
+import pytest
+
+import fitter.pipeline as pipeline
+from fit_material.main import main
+from microfacet.capture import Manifest
+from microfacet.material import Material
+from microfacet.procedural import tabulate_material
+from microfacet.reference import test_manifest, write_reference_capture
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cap")
+    mat = tabulate_material("ggx", 0.15, 0.3, rotation_deg=30, eta=1.5, ks=0.2,
+                            albedo=(0.4, 0.3, 0.2), texels=(4, 3), pattern="concentric")
+    write_reference_capture(folder, test_manifest(texels=(4, 3), lights=(16, 16)), mat)
+    return folder, mat
+
+
+def _run(argv, capsys):
+    code = 0
+    try:
+        main(argv)
+    except SystemExit as e:
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_fit_writes_a_partial_material(capture, tmp_path, capsys):
+    folder, truth = capture
+    out = tmp_path / "mat"
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--chunk", "5"], capsys)
+    assert code == 0, stdout
+    mat = Material.load(out)
+    assert (mat.width, mat.height) == (4, 3) and mat.n_ndfs == 12
+    assert mat.observed is not None and 0.3 < mat.coverage.mean() < 0.95
+    np.testing.assert_allclose(mat.coverage.ravel(), mat.observed.reshape(12, -1).mean(1), rtol=1e-6)
+    assert mat.provenance["fallback"] and "lobe" in mat.provenance["fallback"]
+    assert np.abs(mat.eta - 1.5).max() < 0.05 and np.abs(mat.ks / 0.2 - 1).max() < 0.03
+    assert np.abs(mat.albedo - truth.albedo).max() < 0.01
+    assert not (tmp_path / ".mat.work").exists()          # removed after success
+
+
+def test_pooled_eta_is_one_median_robust_to_the_ends_of_the_range(capture, tmp_path, capsys):
+    """--pool-eta: one η for the sample, the median (in log(η − 1)) of a first per-texel
+    search, so texels whose search ran to an end of the range (1.2, 20) do not count; it
+    excludes --eta."""
+    from fitter.pipeline import pooled_eta
+
+    eta = np.array([1.2, 1.2, 1.2, 1.45, 1.5, 1.5, 1.55, 1.6, 20.0, 20.0, 3.0])
+    assert pooled_eta(eta, np.ones(11, bool)) == pytest.approx(1.5)
+    assert pooled_eta(eta, eta < 2) == pytest.approx(1.0 + np.sqrt(0.45 * 0.5))   # even count
+    with pytest.raises(ValueError, match="no texel"):
+        pooled_eta(eta, np.zeros(11, bool))
+    folder, _ = capture
+    out = tmp_path / "mat"
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--pool-eta"], capsys)
+    assert code == 0, stdout
+    mat = Material.load(out)
+    pooled = mat.provenance["options"]["pooled_eta"]
+    assert np.all(mat.eta == np.float32(pooled)) and abs(pooled - 1.5) < 0.05
+    assert np.abs(mat.ks / 0.2 - 1).max() < 0.03
+    code, _, err = _run(["fit", str(folder), "-o", str(out), "--pool-eta", "--eta", "1.5"], capsys)
+    assert code == 2 and "--pool-eta" in err
+
+
+def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):
+    folder, _ = capture
+    out, work = tmp_path / "mat", tmp_path / "work"
+    args = ["fit", str(folder), "-o", str(out), "--no-synthesis", "--chunk", "4",
+            "--work", str(work), "--keep-work"]
+    assert _run(args, capsys)[0] == 0
+    assert len(list(work.glob("fit_*.npz"))) == 3
+    first = Material.load(out)
+
+    def boom(*a, **k):
+        raise AssertionError("samples re-extracted although checkpoints exist")
+    monkeypatch.setattr(pipeline, "extract_samples", boom)
+    assert _run(args, capsys)[0] == 0                     # all chunks from checkpoints
+    np.testing.assert_array_equal(Material.load(out).ndf, first.ndf)
+    # other options: the checkpoints are stale and must not be reused
+    with pytest.raises(AssertionError, match="re-extracted"):
+        main(args + ["--iterations", "5"])
+
+
+def test_checkpoints_of_another_chunk_size_are_not_reused(capture, tmp_path, capsys):
+    """Checkpoints are named by texel range: a rerun with another --chunk refits what
+    does not match instead of stitching chunks of the wrong size together."""
+    folder, _ = capture
+    work = tmp_path / "work"
+    base = ["fit", str(folder), "--no-synthesis", "--work", str(work), "--keep-work"]
+    assert _run(base + ["-o", str(tmp_path / "a"), "--chunk", "4"], capsys)[0] == 0
+    assert _run(base + ["-o", str(tmp_path / "b"), "--chunk", "6"], capsys)[0] == 0
+    assert len(list(work.glob("fit_*.npz"))) == 3 + 2
+    assert _run(["fit", str(folder), "--no-synthesis", "-o", str(tmp_path / "c"), "--chunk", "6"],
+                capsys)[0] == 0                                  # fresh
+    np.testing.assert_array_equal(Material.load(tmp_path / "b").ndf, Material.load(tmp_path / "c").ndf)
+
+
+def test_fit_in_worker_processes_is_the_same_fit(capture, tmp_path, capsys):
+    """--jobs 2 fits two chunks at once in worker processes, partial fit and refit, and
+    gives the same material as one process with the same chunks; an error in a worker (a
+    missing image with --strict) is reported as in one process."""
+    folder, _ = capture
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert _run(["fit", str(folder), "-o", str(one), "--chunk", "6"], capsys)[0] == 0
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(two), "--chunk", "6", "-j", "2", "--work",
+                            str(tmp_path / "work"), "--keep-work"], capsys)
+    assert code == 0 and "refit" in stdout
+    assert len(list((tmp_path / "work").glob("fit_*.npz"))) == 2
+    assert len(list((tmp_path / "work").glob("refit_*.npz"))) == 2
+    a, b = Material.load(one), Material.load(two)
+    for name in ("ndf", "ks", "eta", "albedo", "observed", "synthesized"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
+
+    broken = tmp_path / "cap"
+    shutil.copytree(folder, broken)
+    missing = Manifest.load(broken).images[5].file
+    (broken / missing).unlink()
+    code, _, err = _run(["fit", str(broken), "-o", str(tmp_path / "m"), "--strict", "-j", "2",
+                         "--chunk", "6", "--no-synthesis"], capsys)
+    assert code == 2 and "error:" in err and missing in err
+    assert not (tmp_path / "m").exists()
+    code, _, err = _run(["fit", str(folder), "-o", str(tmp_path / "m"), "-j", "0"], capsys)
+    assert code == 2 and "--jobs" in err
+
+
+def test_fit_writes_a_dictionary_of_canonical_ndfs(capture, tmp_path, capsys):
+    """--dictionary K: K canonical NDFs with a per-texel index and rotation (docs/method.md §6
+    output) instead of one table per texel. The sample is one GGX turned per texel, so two
+    atoms hold it: each texel's NDF stays within 1 % of the dense fit's and as close to
+    the truth; coverage and the colour maps are the dense fit's."""
+    folder, truth = capture
+    assert _run(["fit", str(folder), "-o", str(tmp_path / "dense")], capsys)[0] == 0
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(tmp_path / "dict"), "--dictionary", "2"], capsys)
+    assert code == 0 and "dictionary: 2 canonical NDFs" in stdout
+    dense, comp = Material.load(tmp_path / "dense"), Material.load(tmp_path / "dict")
+    assert comp.n_ndfs == 2 and comp.observed is None
+    assert comp.provenance["dictionary"]["relative_error"] < 0.01
+    g = dense.grid
+
+    def ndfs(m):
+        return g.normalise(m.texel_ndfs().reshape(-1, *g.shape))
+
+    def rel(x, y):
+        return np.sqrt(((x - y) ** 2).sum((1, 2)) / (y ** 2).sum((1, 2)))
+    assert rel(ndfs(comp), ndfs(dense)).max() < 0.01
+    assert rel(ndfs(comp), ndfs(truth)).max() < 1.2 * rel(ndfs(dense), ndfs(truth)).max() + 0.005
+    np.testing.assert_array_equal(comp.coverage, dense.coverage)
+    np.testing.assert_array_equal(comp.ks, dense.ks)
+
+
+def test_synthesis_hook_and_refit(capture, tmp_path, capsys, monkeypatch):
+    """With a synthesis module, its completed tables are refitted (docs/method.md §5.5) and
+    its masks and confidence are stored."""
+    folder, truth = capture
+    calls = {}
+
+    def synthesize(grid, tables, observed, **kw):
+        calls["shape"] = tables.shape
+        done = truth.texel_ndfs().reshape(tables.shape)    # a perfect synthesis
+        return types.SimpleNamespace(tables=done, synthesized=~observed,
+                                     confidence=np.full(len(tables), 0.9), stats={})
+    monkeypatch.setitem(sys.modules, "fitter.synthesis", types.SimpleNamespace(synthesize=synthesize))
+    out = tmp_path / "mat"
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out)], capsys)
+    assert code == 0 and "refit" in stdout
+    mat = Material.load(out)
+    assert calls["shape"] == (12, 32, 96)
+    assert mat.synthesized is not None and np.all(mat.synthesized == ~mat.observed)
+    np.testing.assert_allclose(mat.confidence, 0.9)
+    assert np.abs(mat.eta - 1.5).max() < 0.05
+
+
+def test_bad_capture_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "cap").mkdir()
+    code, _, err = _run(["fit", str(tmp_path / "cap"), "-o", str(tmp_path / "m")], capsys)
+    assert code == 2 and "manifest.json" in err and err.startswith("error:")
+
+
+def test_excluded_images_are_reported(capture, tmp_path, capsys):
+    folder = tmp_path / "cap"
+    shutil.copytree(capture[0], folder)
+    m = Manifest.load(folder)
+    for im in m.images[:3]:
+        (folder / im.file).unlink()
+    (folder / m.images[3].file).write_text("junk")
+    code, _, err = _run(["fit", str(folder), "-o", str(tmp_path / "m"), "--no-synthesis"], capsys)
+    assert code == 0
+    assert "3 missing image(s) excluded" in err and "corrupt image excluded" in err
+    code, _, err = _run(["fit", str(folder), "-o", str(tmp_path / "m"), "--strict",
+                         "--no-synthesis"], capsys)
+    assert code == 2 and "strict" in err
+
+
+@pytest.mark.parametrize("value", ["x", "0", "5"])
+def test_lobes_option_rejects_what_it_cannot_fit(tmp_path, value, capsys):
+    """--lobes takes auto or 1-4; anything else is a usage error (exit status 2)."""
+    with pytest.raises(SystemExit) as e:
+        main(["fit", str(tmp_path), "-o", str(tmp_path / "m"), "--lobes", value])
+    assert e.value.code == 2
+    assert "expected 'auto' or an integer 1-4" in capsys.readouterr().err
+
+
+def test_fit_material_keeps_freed_memory_on_glibc(monkeypatch):
+    """fitter.heap: on Linux with glibc the heap setting applies (mallopt accepts both
+    parameters), and the fit-material entry point sets it before any command runs."""
+    import platform
+
+    import fitter.heap as heap
+
+    if not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"):
+        pytest.skip("glibc only")
+    assert heap.keep_freed_memory() is True
+    calls = []
+    monkeypatch.setattr(heap, "keep_freed_memory", lambda: calls.append(1) or True)
+    main(["--help"])
+    assert calls == [1]

@@ -1,0 +1,114 @@
+"""fitter.samples: rectification, BRDF samples (docs/method.md §5.1) and reported exclusions."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fitter.samples import extract_samples, reference_samples, summarize_exclusions
+from microfacet.capture import Manifest
+from microfacet.errors import FormatError
+from microfacet.exr import read_channel, write_exr
+from microfacet.procedural import tabulate_material
+from microfacet.reference import test_manifest, write_reference_capture
+
+TEXELS = (6, 6)
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cap")
+    m = test_manifest(texels=TEXELS, lights=(8, 8))
+    mat = tabulate_material("ggx", 0.2, 0.3, rotation_deg=20, eta=1.5, ks=0.2,
+                            albedo=(0.4, 0.3, 0.2), texels=TEXELS, pattern="concentric")
+    write_reference_capture(folder, m, mat)
+    return folder, mat
+
+
+def _copy(src, dst):
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_projection_of_the_plane_is_its_homography():
+    """On z = 0 the pinhole projection the samples use is the homography H = K [r₁ r₂ t]."""
+    c = test_manifest(texels=(4, 4)).camera
+    pts = np.random.default_rng(0).uniform(-0.005, 0.005, (50, 3))
+    pts[:, 2] = 0
+    h = np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1]]) @ np.column_stack(
+        [c.rotation[:, 0], c.rotation[:, 1], c.translation])
+    p = np.column_stack([pts[:, :2], np.ones(50)]) @ h.T
+    np.testing.assert_allclose(c.project(pts), p[:, :2] / p[:, 2:], atol=1e-9)
+
+
+def test_samples_match_the_brdf(capture):
+    """Rectified, bilinearly sampled radiance inverted by §5.1 gives the BRDF at the
+    texel centre (the pixels' own hit points differ by < half a pixel)."""
+    folder, mat = capture
+    m = Manifest.load(folder)
+    s = extract_samples(folder, m)
+    ref = reference_samples(m, mat)
+    assert s.valid.all() and s.rho.shape == (64, 36, 3)
+    assert summarize_exclusions(s.exclusions) == []
+    bright = ref.rho > 1e-3
+    rel = np.abs(s.rho[bright] / ref.rho[bright] - 1)
+    assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 5e-3
+    np.testing.assert_allclose(s.wi, ref.wi)
+    np.testing.assert_allclose(s.wo, ref.wo)
+
+
+def test_chunks_agree_with_whole(capture):
+    folder, _ = capture
+    whole = extract_samples(folder)
+    part = extract_samples(folder, texels=slice(10, 20))
+    np.testing.assert_array_equal(part.rows, whole.rows[10:20])
+    np.testing.assert_allclose(part.rho, whole.rho[:, 10:20])
+
+
+def test_missing_and_corrupt_images_are_excluded_and_reported(capture, tmp_path):
+    folder = _copy(capture[0], tmp_path / "cap")
+    m = Manifest.load(folder)
+    (folder / m.images[3].file).unlink()
+    (folder / m.images[5].file).write_bytes(b"not an exr at all")
+    write_exr(folder / m.images[6].file, {"RGB": np.ones((5, 5, 3))})   # wrong size
+    s = extract_samples(folder)
+    assert s.exclusions["missing"] == [m.images[3].file]
+    assert set(s.exclusions["corrupt"]) == {m.images[5].file, m.images[6].file}
+    assert not s.valid[[3, 5, 6]].any() and s.valid[[0, 1, 2, 4, 7]].all()
+    lines = summarize_exclusions(s.exclusions)
+    assert any("missing" in l for l in lines) and any("corrupt" in l for l in lines)
+    with pytest.raises(FormatError, match="strict"):
+        extract_samples(folder, strict=True)
+
+
+def test_too_few_images_is_an_error(capture, tmp_path):
+    folder = _copy(capture[0], tmp_path / "cap")
+    m = Manifest.load(folder)
+    for im in m.images[:40]:
+        (folder / im.file).unlink()
+    with pytest.raises(FormatError, match="only 24 of 64 images usable"):
+        extract_samples(folder)
+
+
+def test_nan_and_saturated_pixels_are_excluded(capture, tmp_path):
+    folder = _copy(capture[0], tmp_path / "cap")
+    m = Manifest.load(folder)
+    f = folder / m.images[10].file
+    img = read_channel(f, "RGB").copy()
+    img[:, : img.shape[1] // 2] = np.nan                     # half the image broken
+    write_exr(f, {"RGB": img})
+    s = extract_samples(folder)
+    assert 0 < s.exclusions["nonfinite"][m.images[10].file] < 36
+    assert not s.valid[10].all() and s.valid[10].any()
+    assert np.all(np.isfinite(s.rho))
+
+    sat = 0.3 * float(max(np.nanmax(read_channel(folder / im.file, "RGB")) for im in m.images))
+    m.camera.saturation = sat
+    m.save(folder)
+    s = extract_samples(folder)
+    n_sat = sum(s.exclusions["saturated"].values())
+    assert n_sat > 0
+    raw = np.stack([read_channel(folder / im.file, "RGB") for im in m.images])
+    assert np.nanmax(raw) > sat                                     # really saturated pixels exist
+    # every kept sample is below saturation, none of the dropped ones silently kept
+    assert (~s.valid).sum() >= n_sat
