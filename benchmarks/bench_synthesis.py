@@ -12,7 +12,7 @@ between successive sizes (log t₂/t₁ / log N₂/N₁; N log N doubling N give
                                                    [--dictionary K]
 
 ``--dictionary K`` also compresses each completed result into K canonical NDFs
-(:func:`fitter.synthesis.to_dictionary`, what ``fit-material fit --dictionary K`` writes)
+(:func:`fitter.dictionary.to_dictionary`, what ``fit-material fit --dictionary K`` writes)
 and prints its time, its relative error against the completed tables and the size of
 the tables, dense against compressed.
 """
@@ -39,7 +39,8 @@ def run_one(width: int, folder: Path, atoms: int = 0) -> dict:
 
     from synthesis_testdata import default_manifest, partial_capture, relative_l2
 
-    from fitter.synthesis import dictionary_error, synthesize, to_dictionary
+    from fitter.dictionary import dictionary_error, to_dictionary
+    from fitter.synthesis import synthesize
     from microfacet.grid import DEFAULT_GRID as G
     from microfacet.procedural import tabulate_material
 

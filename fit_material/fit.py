@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from fitter.pipeline import fit_capture
+from fitter.pipeline import WorkerDied, fit_capture
 from fitter.samples import summarize_exclusions
 from microfacet.grid import NDFGrid
 
@@ -50,9 +50,12 @@ def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_s
     if jobs == 0:
         raise click.BadParameter("expected a number of processes ≥ 1, or -1 for one per core",
                                  param_hint="--jobs")
-    r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
-                    eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
-                    strict=strict, restart=restart, keep_work=keep_work, jobs=jobs, dictionary=atoms)
+    try:
+        r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
+                        eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
+                        strict=strict, restart=restart, keep_work=keep_work, jobs=jobs, dictionary=atoms)
+    except WorkerDied as e:
+        raise click.ClickException(str(e)) from e
     for line in summarize_exclusions(r.exclusions):
         click.echo(f"warning: {line}", err=True)
     mat = r.material

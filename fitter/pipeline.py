@@ -38,7 +38,6 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-import click
 import numpy as np
 
 from microfacet.capture import Manifest
@@ -53,6 +52,11 @@ from .samples import extract_samples, merge_exclusions, summarize_exclusions
 #: The documented fallback in unobserved bins (docs/fitting.md, "The shape prior").
 FALLBACK = ("unobserved bins hold the per-texel fitted sum of sheared anisotropic GGX "
             "lobes (fitter.partial, docs/method.md §5 prior), normalised with the observed bins")
+
+class WorkerDied(RuntimeError):
+    """A worker process of ``--jobs`` died (out of memory, killed); the message says which
+    stage, what to do and where the finished chunks are kept."""
+
 
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "history")
 
@@ -76,7 +80,7 @@ def _prepare_work(work: Path, key: str, restart: bool) -> None:
 
 
 @dataclass(frozen=True)
-class _Chunk:
+class ChunkJob:
     """One chunk of texels of a stage, with everything a worker process needs to fit it
     and write its checkpoint (so it pickles: no closures)."""
 
@@ -91,7 +95,7 @@ class _Chunk:
     completed: np.ndarray | None = None  # refit: the chunk's completed tables
 
 
-def _fit_chunk(c: _Chunk) -> Path:
+def _fit_chunk(c: ChunkJob) -> Path:
     """Samples, fit (partial, or refit of ``c.completed``) and checkpoint of one chunk."""
     samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
     fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
@@ -123,7 +127,7 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
-def _fit_chunks(chunks: list[_Chunk], jobs: int, bar) -> None:
+def _fit_chunks(chunks: list[ChunkJob], jobs: int, bar) -> None:
     """Fit ``chunks`` in this process (``jobs`` 1) or in ``jobs`` worker processes; on an
     error the chunks not started are cancelled and the error is raised here."""
     if jobs <= 1 or len(chunks) <= 1:
@@ -139,7 +143,7 @@ def _fit_chunks(chunks: list[_Chunk], jobs: int, bar) -> None:
             done.result()
             bar.update()
     except BrokenProcessPool as e:
-        raise click.ClickException(
+        raise WorkerDied(
             f"a worker process of the {chunks[0].stage} stage died ({e}); out of memory? Each of the "
             f"{jobs} workers holds one chunk: rerun with fewer --jobs or a smaller --chunk (the "
             f"chunks already fitted are kept in {chunks[0].checkpoint.parent})") from e
@@ -154,7 +158,7 @@ def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict,
     report. A checkpoint is named by its texel range, so one written with another
     ``chunk`` is never mistaken for this one's."""
     from tqdm import tqdm
-    chunks = [_Chunk(stage, capture, manifest, slice(a, min(a + chunk, n)),
+    chunks = [ChunkJob(stage, capture, manifest, slice(a, min(a + chunk, n)),
                      work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, options, strict,
                      None if completed is None else completed[a:a + chunk])
               for a in range(0, n, chunk)]
@@ -234,10 +238,10 @@ def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=Non
 def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=None,
                          progress=True) -> Material:
     """``atoms`` canonical NDFs with a per-texel index and rotation (docs/method.md §6's
-    compact output; :func:`fitter.synthesis.to_dictionary`). The per-bin masks do not
+    compact output; :func:`fitter.dictionary.to_dictionary`). The per-bin masks do not
     survive the compression; each texel's coverage (fraction of bins observed) does,
     and the dictionary's relative error against the tables goes to the provenance."""
-    from .synthesis import dictionary_error, to_dictionary
+    from .dictionary import dictionary_error, to_dictionary
 
     canonical, index, rotation = to_dictionary(grid, res["tables"], n_atoms=atoms, progress=progress)
     err = dictionary_error(grid, res["tables"], canonical, index, rotation)
@@ -252,14 +256,55 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
                 pool_eta: bool = False, synthesis: bool = True, strict: bool = False,
                 restart: bool = False, keep_work: bool = False, jobs: int = 1,
                 dictionary: int | None = None, progress: bool = True) -> FitResult:
-    """The pipeline of the module docstring on the capture folder ``capture``; writes the
-    material folder ``out`` (checkpoints in ``work``, default ``.OUT.work`` beside it).
-    ``eta`` fixes η; ``pool_eta`` fixes it to :func:`pooled_eta` of a first per-texel pass.
-    ``jobs`` chunks are fitted at once, each in its own process (−1: one per core). The
-    chunks are the same whatever ``jobs`` is, and so is the result (the fit's stopping
-    test is per chunk, so ``chunk`` itself moves results within ``tol``). ``dictionary``:
-    write that many canonical NDFs with a per-texel index and rotation instead of one
-    table per texel (:func:`_dictionary_material`)."""
+    """Fit the capture folder ``capture`` and write the material folder ``out``: the
+    pipeline of the module docstring (docs/fitting.md).
+
+    Parameters
+    ----------
+    capture : path
+        A capture folder (docs/capture-folder.md).
+    out : path
+        The material folder to write (docs/material-folder.md), replaced atomically.
+    work : path, optional
+        The checkpoint folder (default ``.OUT.work`` beside ``out``); a rerun with the same
+        capture and options resumes from it.
+    chunk : int
+        Texels fitted at once (memory grows with chunk × images). The fit's stopping test
+        is per chunk, so ``chunk`` moves results within ``tol``.
+    iterations : int
+        Most σ/D fixed-point iterations (docs/method.md §5.5).
+    tol : float
+        Stop when the mean relative change of the tables is below this.
+    lobes : int or "auto"
+        GGX lobes of the shape prior and fallback.
+    eta : float, optional
+        Fix η instead of fitting it.
+    grid : NDFGrid
+        The NDF table layout.
+    pool_eta : bool
+        Hold one η for every texel: :func:`pooled_eta` of a first per-texel pass.
+    synthesis : bool
+        Complete the NDFs by synthesis (docs/method.md §6) and refit.
+    strict : bool
+        Fail on any unusable image instead of excluding it.
+    restart : bool
+        Discard existing checkpoints.
+    keep_work : bool
+        Keep the work folder after success.
+    jobs : int
+        Chunks fitted at once, each in its own process (−1: one per core). The result does
+        not depend on it.
+    dictionary : int, optional
+        Write that many canonical NDFs with a per-texel index and rotation instead of one
+        table per texel (:func:`_dictionary_material`).
+    progress : bool
+        Show progress bars.
+
+    Returns
+    -------
+    FitResult
+        The saved material, the partial one, the image exclusions and the statistics.
+    """
     if pool_eta and eta is not None:
         raise ValueError("give either a fixed eta or pool_eta, not both")
     if jobs == -1:

@@ -9,6 +9,36 @@ the texel's table with probability ∝ D cos θ_h dω (Walker's alias method) an
 vector uniformly in solid angle inside it, so the sampling density is exactly the
 piecewise-constant ``pdf_h = mass_b / dω_b`` that :meth:`pdf` returns.
 
+Parameters (docs/plugin.md):
+
+.. list-table::
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - ``filename``
+     - string
+     - A material folder (docs/material-folder.md), relative to the scene file.
+   * - ``ndf``
+     - tensor, exposed
+     - The K NDF tables (K, n_θ, n_φ), normalised so that ∫ D (h·n) dω = 1.
+   * - ``ndf_index``
+     - int per texel, exposed
+     - The table of each texel (H × W).
+   * - ``rotation``
+     - float per texel, exposed
+     - The rotation of each texel's table about n, radians: D_x(h) = D(R_z(−angle) h).
+   * - ``ks``, ``albedo``
+     - RGB per texel, exposed
+     - The specular reflectance k_s and the diffuse albedo a_d, in [0, 1].
+   * - ``eta``
+     - float per texel, exposed
+     - The index of refraction of the normalised Fresnel term (≥ 1).
+
+The exposed parameters are opaque device arrays: changing them through ``mi.traverse``
+(or loading another material with the same grid and texel count) recompiles nothing.
+
 This module must be (re)imported after a variant is selected; use
 :func:`mitsuba_plugin.set_variant`.
 """

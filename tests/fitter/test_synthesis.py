@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fitter.synthesis import (SynthesisResult, dictionary_error, fallback_fill,
-                              reachable_rings, synthesize, to_dictionary)
+from fitter.dictionary import dictionary_error, to_dictionary
+from fitter.fallback import fallback_fill, reachable_rings
+from fitter.synthesis import SynthesisResult, synthesize
 from fitter.synthesis_match import (ExampleSpectra, TargetSpectra, correlations_all,
                                     refine_rotation, shape_features)
 from synthesis_testdata import default_manifest, partial_capture, relative_l2
