@@ -42,7 +42,7 @@ from microfacet.procedural import tabulate_material
 from microfacet.reference import test_manifest, write_reference_capture
 
 
-def run(size, lights, chunk, max_chunks, n_lobes, ndf):
+def run(size, lights, chunk, max_chunks, lobes, ndf):
     manifest = test_manifest(texels=(size, size), lights=lights, image_size=(64, 64))
     mat = tabulate_material(ndf, 0.15, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2,
                             albedo=(0.4, 0.3, 0.2), texels=(size, size), pattern="concentric")
@@ -54,7 +54,7 @@ def run(size, lights, chunk, max_chunks, n_lobes, ndf):
     t_samples = time.perf_counter() - t0
     tracemalloc.start()
     t0 = time.perf_counter()
-    fit = PartialNDFFit(chunk=chunk, n_lobes=n_lobes).fit(samples)
+    fit = PartialNDFFit(chunk=chunk, lobes=lobes).fit(samples)
     t_fit = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
@@ -90,14 +90,14 @@ def compare_malloc(argv) -> None:
               f"max RSS ×{k['rss_mib'] / d['rss_mib']:.2f}")
 
 
-def compare_jobs(size, lights, chunk, jobs, n_lobes, ndf) -> None:
+def compare_jobs(size, lights, chunk, jobs, lobes, ndf) -> None:
     """``fit_capture`` with 1 and with ``jobs`` worker processes on one capture folder."""
     keep_freed_memory()
     mat = tabulate_material(ndf, 0.15, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2,
                             albedo=(0.4, 0.3, 0.2), texels=(size, size), pattern="concentric")
     n = size * size
     print(f"fit-material fit, partial fit only: {size}x{size} texels, {lights[0] * lights[1]} lights, "
-          f"{-(-n // chunk)} chunks of {chunk} texels, ground truth {ndf}, {n_lobes}-lobe prior")
+          f"{-(-n // chunk)} chunks of {chunk} texels, ground truth {ndf}, {lobes}-lobe prior")
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         capture = write_reference_capture(Path(tmp) / "capture", test_manifest(texels=(size, size),
@@ -107,7 +107,7 @@ def compare_jobs(size, lights, chunk, jobs, n_lobes, ndf) -> None:
         walls, mats = {}, {}
         for j in (1, jobs):
             t0 = time.perf_counter()
-            mats[j] = fit_capture(capture, Path(tmp) / f"m{j}", chunk=chunk, lobes=n_lobes, jobs=j,
+            mats[j] = fit_capture(capture, Path(tmp) / f"m{j}", chunk=chunk, lobes=lobes, jobs=j,
                                   synthesis=False, progress=False).material
             walls[j] = time.perf_counter() - t0
             print(f"{j:>5} {walls[j]:>8.1f} {n / walls[j]:>9.1f} {walls[1] / walls[j]:>8.2f}", flush=True)

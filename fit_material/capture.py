@@ -23,7 +23,9 @@ from .options import rgb_option
 @click.option("--led-port", default=DEFAULT_LED_URL, show_default=True,
               help="LED-board serial port or pyserial URL")
 @click.option("--camera", default="sim", show_default=True,
-              help="'sim' (Mitsuba renders the emulated rig) or 'watch:FOLDER' (tethered camera)")
+              help="'sim' (Mitsuba renders the emulated rig, every camera) or 'watch:FOLDER' "
+                   "(tethered camera); a rig with several cameras takes one folder per camera, "
+                   "comma-separated in camera order: 'watch:A,B'")
 @click.option("--resume", is_flag=True, help="continue an interrupted capture in OUT")
 @click.option("--reference", callback=rgb_option(0.0, 1.0, low_open=True), default=None, metavar="ALBEDO",
               help="OUT is a capture of a white diffuse reference of this albedo: calibrate "

@@ -21,7 +21,7 @@ from .options import lobes_option
               help="checkpoint folder (default: .MATERIAL.work beside the output)")
 @click.option("--chunk", type=click.IntRange(min=1), default=4096, show_default=True,
               help="texels fitted at once (memory ∝ chunk × images)")
-@click.option("--iterations", type=click.IntRange(min=1), default=30, show_default=True,
+@click.option("--max-iter", "--iterations", "max_iter", type=click.IntRange(min=1), default=30, show_default=True,
               help="maximum σ/D fixed-point iterations (docs/method.md §5.5)")
 @click.option("--tol", type=float, default=1e-4, show_default=True,
               help="stop when the mean relative change of the tables is below this")
@@ -42,7 +42,7 @@ from .options import lobes_option
 @click.option("-j", "--jobs", type=click.IntRange(min=-1), default=1, show_default=True,
               help="chunks fitted at once, each in its own process (-1: one per core; "
                    "memory × jobs; see --chunk for how many chunks there are)")
-def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_shape, no_synthesis,
+def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, grid_shape, no_synthesis,
         strict, restart, keep_work, atoms, jobs):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
     if pool_eta and eta is not None:
@@ -51,7 +51,7 @@ def fit(capture, out, work, chunk, iterations, tol, lobes, eta, pool_eta, grid_s
         raise click.BadParameter("expected a number of processes ≥ 1, or -1 for one per core",
                                  param_hint="--jobs")
     try:
-        r = fit_capture(capture, out, work=work, chunk=chunk, iterations=iterations, tol=tol, lobes=lobes,
+        r = fit_capture(capture, out, work=work, chunk=chunk, max_iter=max_iter, tol=tol, lobes=lobes,
                         eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
                         strict=strict, restart=restart, keep_work=keep_work, jobs=jobs, dictionary=atoms)
     except WorkerDied as e:

@@ -25,7 +25,7 @@ def rgb_option(low: float | None = None, high: float | None = None, low_open: bo
 
 
 def lobes_option(f):
-    """``--lobes auto|1..4``: lobes of the fitter's shape prior (fitter.partial)."""
+    """``--lobes auto|1..4``: lobes of the fitter's shape prior (fitter.prior)."""
     def parse(ctx, param, value):
         if value == "auto":
             return value

@@ -125,9 +125,9 @@ class AnalyticBaseline:
     #: names of the nonlinear parameters θ, in the fit's unconstrained coordinates
     theta_names: tuple[str, ...] = ()
 
-    def __init__(self, n_iter: int = 30, chunk: int = 1024, grid_samples: int = 64,
+    def __init__(self, max_iter: int = 30, chunk: int = 1024, grid_samples: int = 64,
                  lm_samples: int = 256, tol: float = 1e-6):
-        self.n_iter = n_iter
+        self.max_iter = max_iter
         self.chunk = chunk
         self.grid_samples = grid_samples
         self.lm_samples = lm_samples
@@ -200,7 +200,7 @@ class AnalyticBaseline:
         r, rss = self._residuals(wi, wo, rho, w2, theta)
         active = np.ones(n, bool)
         eps = 1e-4
-        for _ in range(self.n_iter):
+        for _ in range(self.max_iter):
             a_idx = np.flatnonzero(active)
             if a_idx.size == 0:
                 break
@@ -254,7 +254,7 @@ class AnalyticBaseline:
     @classmethod
     def merge(cls, parts: list["AnalyticBaseline"]) -> "AnalyticBaseline":
         """One model from models fitted to disjoint chunks of texels (in order)."""
-        out = cls(parts[0].n_iter, parts[0].chunk, parts[0].grid_samples, parts[0].lm_samples, parts[0].tol)
+        out = cls(parts[0].max_iter, parts[0].chunk, parts[0].grid_samples, parts[0].lm_samples, parts[0].tol)
         out.theta_ = np.concatenate([p.theta_ for p in parts])
         out.params_ = {k: np.concatenate([p.params_[k] for p in parts]) for k in parts[0].params_}
         out.rss_ = np.concatenate([p.rss_ for p in parts])

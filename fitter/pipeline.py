@@ -212,7 +212,7 @@ class FitResult:
 def pooled_eta(eta, ok) -> float:
     """One η for a sample of one material: the median of the per-texel η of the fitted
     texels ``ok``, taken in log(η − 1), the scale of the η search
-    (:func:`fitter.partial.eta_candidates`)."""
+    (:func:`fitter.eta_search.eta_candidates`)."""
     e = np.asarray(eta, np.float64)[np.asarray(ok, bool)]
     if e.size == 0:
         raise ValueError("no texel could be fitted, so there is no η to pool")
@@ -251,7 +251,7 @@ def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=Non
         provenance={**(provenance or {}), "dictionary": {"atoms": len(canonical), "relative_error": err}})
 
 
-def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int = 30, tol: float = 1e-4,
+def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
                 pool_eta: bool = False, synthesis: bool = True, strict: bool = False,
                 restart: bool = False, keep_work: bool = False, jobs: int = 1,
@@ -271,7 +271,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
     chunk : int
         Texels fitted at once (memory grows with chunk × images). The fit's stopping test
         is per chunk, so ``chunk`` moves results within ``tol``.
-    iterations : int
+    max_iter : int
         Most σ/D fixed-point iterations (docs/method.md §5.5).
     tol : float
         Stop when the mean relative change of the tables is below this.
@@ -315,11 +315,11 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, iterations: int =
     manifest = Manifest.load(capture)
     w, h = manifest.sample.texels
     n = w * h
-    options = {"iterations": iterations, "tol": tol, "lobes": lobes, "eta": eta,
+    options = {"max_iter": max_iter, "tol": tol, "lobes": lobes, "eta": eta,
                "pool_eta": pool_eta, "grid": grid.to_json(), "strict": strict}
     work = Path(work) if work else out.parent / f".{out.name}.work"
     _prepare_work(work, _work_key(capture, manifest, options), restart)
-    kw = dict(n_iter=iterations, tol=tol, n_lobes=lobes, eta=eta, chunk=chunk)
+    kw = dict(max_iter=max_iter, tol=tol, lobes=lobes, eta=eta, chunk=chunk)
 
     def run(stage, completed=None):
         return _run_chunks(stage, capture, manifest, work, n, chunk, grid, dict(kw), strict, jobs,

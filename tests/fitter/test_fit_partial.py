@@ -7,9 +7,12 @@ import shutil
 import numpy as np
 import pytest
 
-from fitter.partial import (PartialNDFFit, Splat, conservative_eta, disk_stencil, fill_on_disk,
-                            masked_quantile, noise_misfit, push_pull, refit)
+from fitter.diffuse import masked_quantile
+from fitter.eta_search import conservative_eta
+from fitter.partial import PartialNDFFit, refit
+from fitter.prior import noise_misfit
 from fitter.samples import extract_samples, reference_samples
+from fitter.splat import Splat, disk_stencil, fill_on_disk, push_pull
 from microfacet.analytic import make_ndf
 from microfacet.capture import Manifest
 from microfacet.errors import FormatError
@@ -78,7 +81,7 @@ def test_satin_two_lobe_round_trip(tmp_path):
     """The two-lobe satin NDF (analytic.satin2), fitted with the two-lobe prior."""
     mat = _material("satin2", 0.15, 0.3, (6, 6), rotation=30.0)
     s = extract_samples(_capture(tmp_path / "cap", mat, (6, 6)))
-    fit = PartialNDFFit(n_lobes=2).fit(s)
+    fit = PartialNDFFit(lobes=2).fit(s)
     e = _errors(fit, s, mat)
     print(f"\nsatin2: D err max {e['ndf'].max():.4f}, k_s {e['ks'].max():.4f}, "
           f"η {e['eta'].max():.4f}, albedo {e['albedo'].max():.4f}")
@@ -107,7 +110,7 @@ def test_broad_lobe_keeps_its_eta(tmp_path):
     capped at α = 0.5, η sat at 1.2 and the misfit was 10× larger)."""
     mat = _material("ggx", 0.7, 0.7, (3, 3), rotation=0.0)
     s = extract_samples(_capture(tmp_path / "broad", mat, (3, 3)))
-    fit = PartialNDFFit(n_lobes="auto").fit(s)
+    fit = PartialNDFFit(lobes="auto").fit(s)
     e = _errors(fit, s, mat)
     print(f"\nbroad GGX: η {fit.eta_.round(3)}, D err max {e['ndf'].max():.4f}, k_s {e['ks'].max():.4f}, "
           f"albedo {e['albedo'].max():.4f}")
@@ -119,12 +122,11 @@ def test_broad_lobe_keeps_its_eta(tmp_path):
 
 
 def test_only_broad_lobes_that_fit_hold_the_ggx_albedo():
-    """_hold_broad: a single lobe wider than BROAD_LOBE holds the GGX albedo only where
+    """hold_broad: a single lobe wider than BROAD_LOBE holds the GGX albedo only where
     it explains the data; a narrow lobe, a badly fitting broad one (one lobe stretched
     over a satin's two), a two-lobe texel or one without a GGX fit keep their own."""
-    from types import SimpleNamespace
-
-    from fitter.partial import BROAD_LOBE_MISFIT, LobeFit, lobe_width
+    from fitter.diffuse import BROAD_LOBE_MISFIT, hold_broad
+    from fitter.prior import LobeFit, lobe_width
 
     def lobe(alpha):        # an isotropic GGX lobe of width alpha, peak 1 at the pole
         return [1.0, 0.0, 0.0, 1.0 / alpha ** 2, 1.0 / alpha ** 2, 0.0]
@@ -135,27 +137,27 @@ def test_only_broad_lobes_that_fit_hold_the_ggx_albedo():
     ggx = np.full((5, 3), 0.2)
     ggx[4] = np.nan
     single = np.array([True, True, True, False, True])
-    hold, d = PartialNDFFit()._hold_broad(SimpleNamespace(ggx_diffuse=ggx), fit, single, np.full((5, 3), 0.1))
+    hold, d = hold_broad(fit, single, np.full((5, 3), 0.1), ggx)
     assert hold.tolist() == [True, False, False, False, False]
     np.testing.assert_allclose(d[:, 0], [0.2, 0.1, 0.1, 0.1, 0.1])
 
 
 def test_auto_lobes_choose_what_the_data_support(tmp_path):
-    """``n_lobes="auto"``: one lobe for a GGX texel, two for a satin texel whose two
+    """``lobes="auto"``: one lobe for a GGX texel, two for a satin texel whose two
     thread lobes both lie in the observed patch, and the same fit as the fixed choice."""
     ggx = _material("ggx", 0.1, 0.25, (2, 2), rotation=30.0)
     satin = _material("satin2", 0.15, 0.3, (2, 2), rotation=30.0)
     for mat, want in ((ggx, 1), (satin, 2)):
         s = extract_samples(_capture(tmp_path / f"c{want}", mat, (2, 2)))
-        auto = PartialNDFFit(n_lobes="auto").fit(s)
-        fixed = PartialNDFFit(n_lobes=want).fit(s)
+        auto = PartialNDFFit(lobes="auto").fit(s)
+        fixed = PartialNDFFit(lobes=want).fit(s)
         assert np.all(auto.lobe_count_ == want)
         # the same fit, reached on a different path (round 0 fits both priors)
         assert np.abs(auto.eta_ - fixed.eta_).max() < 0.02
         d = np.linalg.norm(auto.tables_ - fixed.tables_, axis=(1, 2)) / np.linalg.norm(fixed.tables_, axis=(1, 2))
         assert d.max() < 0.02
-    with pytest.raises(ValueError, match="n_lobes"):
-        PartialNDFFit(n_lobes="two")
+    with pytest.raises(ValueError, match="lobes"):
+        PartialNDFFit(lobes="two").fit(s)
 
 
 def test_conservative_eta_rule():

@@ -126,7 +126,7 @@ def test_demo_rig_satin_held_out_lights_reach_40_db(tmp_path):
     circles, 12 × 12 texels, closed-form capture, one pooled η as the demo fits it):
     held-out lights ≥ 40 dB (40.4; 40.8 with per-texel η). Texels whose lobes the 45°
     camera sees only in part need the gaps between LED tracks filled from their angular
-    neighbours (fitter.partial.fill_on_disk); filled in (ring, φ) index space they gave
+    neighbours (fitter.splat.fill_on_disk); filled in (ring, φ) index space they gave
     37-38 dB."""
     cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
                           pool_eta=True, progress=False)

@@ -1,0 +1,49 @@
+"""σ(k) of NDF tables at the sample directions, as the renderer computes it
+(docs/method.md §2; the iteration of §5.5).
+
+σ(k) = ∫ D(h) max(0, k·h) dω is linear in the table D, so for one grid it is a matrix:
+the projected-area rows of the coarse σ table of :mod:`microfacet.tables`, looked up
+bilinearly exactly as :class:`microfacet.brdf.BRDF` renders. :class:`SigmaLookup` applies
+it to a chunk of texels at once.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from microfacet import ops
+from microfacet.grid import NDFGrid
+from microfacet.tables import SIGMA_GRID
+
+
+@lru_cache(maxsize=4)
+def _sigma_matrix(grid: NDFGrid, sigma_grid: NDFGrid) -> np.ndarray:
+    """(sigma_grid.size, grid.size) float32 S with S @ D = σ at the σ-table directions."""
+    dirs = sigma_grid.centre_directions.reshape(-1, 3)
+    return np.concatenate([grid.projected_area_matrix(dirs[a:a + 256])
+                           for a in range(0, len(dirs), 256)]).astype(np.float32)
+
+
+class SigmaLookup:
+    """σ(i_q) and σ(o) of a chunk of texels for any tables D, by matrix products.
+
+    Only the σ-table cells that the chunk's directions touch are computed: σ_cells =
+    D @ S_usedᵀ (one GEMM), then the bilinear stencil of :func:`microfacet.brdf.lookup`.
+    """
+
+    def __init__(self, grid: NDFGrid, wi, wo, sigma_grid: NDFGrid = SIGMA_GRID):
+        k = np.concatenate([wi, wo[None]], axis=0)                    # (Q+1, N, 3)
+        idx, self.w = ops.bilinear_stencil(ops.NP, *sigma_grid.continuous_coords(k),
+                                           sigma_grid.n_theta, sigma_grid.n_phi)
+        idx = np.stack(idx)                                           # (4, Q+1, N)
+        used, inv = np.unique(idx, return_inverse=True)
+        self.idx = inv.reshape(idx.shape)
+        self.S = _sigma_matrix(grid, sigma_grid)[used]                # (U, size)
+
+    def __call__(self, tables):
+        """σ(i) (Q, N) and σ(o) (N,) for flat tables (N, size)."""
+        cells = tables.astype(np.float32) @ self.S.T                  # (N, U)
+        n = np.arange(cells.shape[0])[None, :]
+        s = sum(wk * cells[n, ik] for ik, wk in zip(self.idx, self.w)).astype(np.float64)
+        return s[:-1], s[-1]
