@@ -19,7 +19,14 @@ Exclusions are never silent. :func:`extract_samples` drops, and lists in
 - ``nonfinite``: per image, the number of texels whose bilinear taps hold NaN or Inf;
 - ``saturated``: per image, the number of texels with a tap at or above the camera's
   saturation level (the true value is unknown, so the sample is dropped);
-- ``outside``: texels whose footprint is not fully inside the image (all samples).
+- ``outside``: texels whose footprint is not fully inside the image (all samples);
+- ``occluded``: per image, the number of texels (inside the image) whose line of sight
+  to the image's camera crosses the LED bar (:mod:`microfacet.occlusion`: geometry
+  only, from the manifest's light positions, cameras and ``rig.leds``).
+
+A capture with several cameras is read one camera at a time (``camera=k``: that
+camera's images, with its own view directions); the joint fit of all cameras is not
+implemented yet.
 
 A dropped sample has ``valid = False``. If fewer than ``min_image_fraction`` of the
 images are usable (or any is unusable with ``strict=True``) a
@@ -35,6 +42,7 @@ import numpy as np
 from microfacet.capture import Camera, Manifest
 from microfacet.errors import FormatError
 from microfacet.exr import read_channel
+from microfacet.occlusion import occluded
 from microfacet.radiometry import brdf_from_radiance, light_directions, view_directions
 
 
@@ -80,9 +88,27 @@ def texel_indices(manifest: Manifest, texels=None) -> tuple[np.ndarray, np.ndarr
     return flat // w, flat % w
 
 
+def camera_manifest(manifest: Manifest, camera: int | None = None) -> Manifest:
+    """The single-camera manifest of camera ``camera`` (``None``: the manifest itself,
+    which must then have one camera)."""
+    n = manifest.n_cameras
+    if camera is None:
+        if n > 1:
+            raise ValueError(f"the capture has {n} cameras: pass camera=k (0..{n - 1}) to "
+                             "take one camera's samples (a joint fit of several cameras is "
+                             "not implemented yet)")
+        return manifest
+    if isinstance(camera, bool) or not isinstance(camera, (int, np.integer)) or not 0 <= camera < n:
+        raise ValueError(f"camera must be an index in 0..{n - 1} (got {camera!r})")
+    return manifest if n == 1 else manifest.for_camera(int(camera))
+
+
 def texel_geometry(manifest: Manifest, rows, cols):
     """Texel centres X (N, 3), light directions i_q (Q, N, 3), squared light distances
-    (Q, N) and view directions o (N, 3)."""
+    (Q, N) and view directions o (N, 3) of a single-camera manifest."""
+    if manifest.n_cameras > 1:
+        raise ValueError("texel_geometry needs a single-camera manifest "
+                         "(fitter.samples.camera_manifest)")
     x = manifest.sample.texel_positions()[rows, cols]
     lights = np.stack([im.light_position for im in manifest.images])
     wi, dist2 = light_directions(lights, x)
@@ -107,23 +133,48 @@ def bilinear_taps(camera: Camera, uv):
 
 
 def extract_samples(folder, manifest: Manifest | None = None, texels=None, strict: bool = False,
-                    min_image_fraction: float = 0.5, progress: bool = False) -> TexelSamples:
+                    min_image_fraction: float = 0.5, progress: bool = False,
+                    camera: int | None = None) -> TexelSamples:
     """BRDF samples of the selected texels from the capture in ``folder`` (docs/method.md §5.1).
 
     Reads every image once; call it per chunk of texels to bound memory (Q × N × 3
     values). See the module docstring for what is excluded and reported.
+
+    Parameters
+    ----------
+    folder : path
+        The capture folder.
+    manifest : Manifest, optional
+        Its manifest (default: read from ``folder``).
+    texels : None, slice, index array or (rows, cols)
+        Which texels (:func:`texel_indices`).
+    strict, min_image_fraction
+        When missing or corrupt images make the capture unusable (FormatError).
+    progress : bool
+        Show a progress bar while reading.
+    camera : int, optional
+        Only this camera's images (Q = its image count, ``wo`` its view directions).
+        Required for a capture with several cameras; ``None`` on a one-camera capture.
+
+    Returns
+    -------
+    TexelSamples
+        ``valid`` is False for every excluded sample, ``exclusions`` says why.
     """
     folder = Path(folder)
     manifest = Manifest.load(folder) if manifest is None else manifest
+    manifest = camera_manifest(manifest, camera)
     cam = manifest.camera
     rows, cols = texel_indices(manifest, texels)
     x, wi, dist2, wo = texel_geometry(manifest, rows, cols)
     prow, pcol, pw, inside = bilinear_taps(cam, cam.project(x))
     q, n = wi.shape[:2]
     radiance = np.zeros((q, n, 3))
-    valid = np.broadcast_to(inside, (q, n)).copy()
+    blocked = occluded(manifest, x) & inside
+    valid = inside & ~blocked
     ex = {"missing": [], "corrupt": {}, "nonfinite": {}, "saturated": {},
-          "outside": int(np.count_nonzero(~inside))}
+          "outside": int(np.count_nonzero(~inside)),
+          "occluded": {im.file: int(c) for im, c in zip(manifest.images, blocked.sum(axis=1)) if c}}
     images = manifest.images
     if progress:
         from tqdm import tqdm
@@ -184,7 +235,8 @@ def summarize_exclusions(ex: dict) -> list[str]:
         lines.append(f"corrupt image excluded: {f}: {p}")
     if len(ex.get("corrupt", {})) > 5:
         lines.append(f"... {len(ex['corrupt']) - 5} more corrupt images excluded")
-    for key, what in (("nonfinite", "NaN/Inf"), ("saturated", "saturated")):
+    for key, what in (("nonfinite", "NaN/Inf"), ("saturated", "saturated"),
+                      ("occluded", "LED-bar occluded")):
         d = ex.get(key, {})
         if d:
             lines.append(f"{sum(d.values())} {what} texel sample(s) excluded in {len(d)} image(s)")
@@ -198,7 +250,7 @@ def merge_exclusions(a: dict, b: dict) -> dict:
     out = {"missing": sorted(set(a.get("missing", [])) | set(b.get("missing", []))),
            "corrupt": {**a.get("corrupt", {}), **b.get("corrupt", {})},
            "outside": a.get("outside", 0) + b.get("outside", 0)}
-    for key in ("nonfinite", "saturated"):
+    for key in ("nonfinite", "saturated", "occluded"):
         d = dict(a.get(key, {}))
         for f, c in b.get(key, {}).items():
             d[f] = d.get(f, 0) + c
@@ -206,13 +258,17 @@ def merge_exclusions(a: dict, b: dict) -> dict:
     return out
 
 
-def reference_samples(manifest: Manifest, material, texels=None) -> TexelSamples:
+def reference_samples(manifest: Manifest, material, texels=None,
+                      camera: int | None = None) -> TexelSamples:
     """Exact, noise-free samples of a known material at the texel centres, straight from
-    the BRDF (no images): for tests and benchmarks at sizes where images would be huge."""
+    the BRDF (no images): for tests and benchmarks at sizes where images would be huge.
+    Every sample is valid (no exclusions, not even LED-bar occlusion); ``camera`` as in
+    :func:`extract_samples`."""
     from microfacet.brdf import BRDF
+    manifest = camera_manifest(manifest, camera)
     rows, cols = texel_indices(manifest, texels)
     _, wi, _, wo = texel_geometry(manifest, rows, cols)
     rho = BRDF(material)(rows[None], cols[None], wi, np.broadcast_to(wo, wi.shape))
     valid = np.ones(wi.shape[:2], bool)
     return TexelSamples(rows, cols, wi, wo, rho, valid, {"missing": [], "corrupt": {},
-                        "nonfinite": {}, "saturated": {}, "outside": 0})
+                        "nonfinite": {}, "saturated": {}, "outside": 0, "occluded": {}})

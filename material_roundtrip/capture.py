@@ -17,21 +17,25 @@ from .ground_truth import GroundTruth
 
 
 def rig_manifest(config: RoundTripConfig, texels=None) -> Manifest:
-    """Every light position of the rig's plan (no images yet), from the rig file."""
+    """Every light position of the rig's plan (no images yet), from the rig file, seen
+    by every camera of the rig (each image names its camera)."""
+    import copy
+
     from rig.config import RigConfig
     from rig.plan import make_plan
 
     rig = RigConfig.load(config.rig)
-    over = {k: dict(v) for k, v in config.rig_overrides.items()}
+    over = copy.deepcopy(dict(config.rig_overrides))
     if texels is not None:
         over.setdefault("sample", {})["texels"] = list(texels)
     if over:
         rig = rig.with_overrides(**over)
     images = [CaptureImage(file=e.file, led=e.led, gantry_mm=e.gantry_mm,
                            light_position=rig.light_position(e.gantry_mm, e.led),
-                           intensity=rig.nominal_intensity(), exposure_s=e.exposure_s)
+                           intensity=rig.nominal_intensity(), exposure_s=e.exposure_s,
+                           camera=e.camera)
               for e in make_plan(rig)]
-    return Manifest(camera=rig.camera(), sample=rig.sample(), images=images, rig=rig.to_json(),
+    return Manifest(cameras=rig.cameras(), sample=rig.sample(), images=images, rig=rig.to_json(),
                     provenance={"source": "material_roundtrip.capture.rig_manifest"})
 
 

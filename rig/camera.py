@@ -5,9 +5,12 @@
 
 - :class:`SimulatedCamera` renders the rig scene with Mitsuba: the sample lit by the
   LEDs that *physically* emit in the emulated world (:mod:`rig.emulator.base`), at the
-  carriage's true position, with the LEDs' true intensities. The scene is built and
-  compiled once; moving the light only updates traversed parameters
-  (``light.position``, ``light.intensity.value``), so no kernel is recompiled.
+  carriage's true position, with the LEDs' true intensities, seen by one of the rig's
+  cameras (``camera_index``; a rig with several cameras has one SimulatedCamera, and so
+  one Mitsuba scene, per camera). The scene is built and compiled once; moving the light
+  only updates traversed parameters (``light.position``, ``light.intensity.value``), so
+  no kernel is recompiled. The LED bar is not rendered: the pixels it hides are found
+  geometrically (:mod:`microfacet.occlusion`) and masked by the fitter.
 - :class:`FolderWatcherCamera` is the seam for a real camera: tethering software
   (gphoto2, the vendor's tool) writes each shot into a folder as a linear EXR; the
   backend triggers the shot (an optional callable) and waits for the new file.
@@ -89,18 +92,34 @@ class MitsubaRenderer:
 
 
 class SimulatedCamera(CameraBackend):
-    """Mitsuba renders what the camera of the rig would see."""
+    """Mitsuba renders what camera ``camera_index`` of the rig would see.
 
-    def __init__(self, rig, material, world=None, sensor: SensorModel | None = None):
+    Parameters
+    ----------
+    rig : RigConfig
+        The rig description (docs/method.md §4).
+    material : str or path
+        What the sample is made of (:func:`rig.scene.bsdf_spec`).
+    world : optional
+        The emulated world whose emitting LEDs light the scene (:meth:`lights`).
+    sensor : SensorModel, optional
+        Default: the camera's ``saturation``, ``shot_noise`` and ``read_noise``.
+    camera_index : int
+        Which of the rig's cameras (default: the primary one).
+    """
+
+    def __init__(self, rig, material, world=None, sensor: SensorModel | None = None,
+                 camera_index: int = 0):
         from . import scene as rig_scene
         import mitsuba as mi
         self.mi = mi
         self.rig = rig
-        self.camera = rig.camera()
+        self.camera_index = camera_index
+        self.camera = rig.camera(camera_index)
         self.sample: Sample = rig.sample()
         self.world = world
         self.material = str(material)
-        C = rig.camera_cfg
+        C = rig.camera_cfgs[camera_index]
         self.sensor = sensor or SensorModel(self.camera.saturation, C["shot_noise"], C["read_noise"])
         self.spp = C["spp"]
         self.bsdf = rig_scene.bsdf_spec(material)
@@ -132,7 +151,7 @@ class SimulatedCamera(CameraBackend):
     def describe(self) -> dict:
         return {"backend": "simulated (Mitsuba " + self.mi.__version__ + ", " + self.mi.variant() + ")",
                 "material": self.material, "bsdf": {k: v for k, v in self.bsdf.items() if k != "object"},
-                "spp": self.spp, "sensor": {"shot_noise": self.sensor.shot_noise,
+                "camera": self.camera_index, "spp": self.spp, "sensor": {"shot_noise": self.sensor.shot_noise,
                                             "read_noise": self.sensor.read_noise}}
 
 

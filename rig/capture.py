@@ -20,8 +20,36 @@ def _world_of(url: str) -> str | None:
     return parse_url(url)[1].get("world", "default")
 
 
-def build_camera(spec: str, rig, material, gantry_url: str, led_url: str):
-    """The camera backend of ``spec`` (``sim`` or ``watch:FOLDER``)."""
+def watch_folders(spec: str, n_cameras: int) -> list[str]:
+    """The folders of ``watch:A,B,...``: one per camera of the rig, in camera order."""
+    folders = [f.strip() for f in spec[len("watch:"):].split(",")]
+    if not all(folders):
+        raise CameraSpecError(f"camera: an empty folder in {spec!r} (expected watch:FOLDER or "
+                              "watch:FOLDER0,FOLDER1,... one per camera)")
+    if len(set(folders)) != len(folders):
+        raise CameraSpecError(f"camera: {spec!r} names a watch folder twice; each camera needs "
+                              "its own folder")
+    if len(folders) != n_cameras:
+        raise CameraSpecError(f"camera: the rig has {n_cameras} camera(s) but {spec!r} names "
+                              f"{len(folders)} watch folder(s); give one per camera, "
+                              "comma-separated in camera order (watch:A,B)")
+    return folders
+
+
+def build_cameras(spec: str, rig, material, gantry_url: str, led_url: str) -> list:
+    """The camera backends of ``spec``, one per camera of the rig, in its order.
+
+    Parameters
+    ----------
+    spec : str
+        ``sim`` (Mitsuba renders every camera of the emulated rig) or
+        ``watch:FOLDER[,FOLDER...]`` (tethered cameras: one watch folder per camera).
+    rig : RigConfig
+    material : str
+        What the simulated cameras render.
+    gantry_url, led_url : str
+        The ports; ``sim`` needs both to be ``sim://`` emulators of the same world.
+    """
     from .camera import FolderWatcherCamera, SimulatedCamera
     if spec == "sim":
         worlds = {_world_of(gantry_url), _world_of(led_url)}
@@ -29,10 +57,12 @@ def build_camera(spec: str, rig, material, gantry_url: str, led_url: str):
             raise CameraSpecError("the simulated camera needs both the gantry and the LED port to be "
                                   "sim:// emulators of the same world (world=…)")
         from .emulator import world
-        return SimulatedCamera(rig, material, world(worlds.pop()))
+        w = world(worlds.pop())
+        return [SimulatedCamera(rig, material, w, camera_index=k) for k in range(rig.n_cameras)]
     if spec.startswith("watch:"):
-        return FolderWatcherCamera(spec[len("watch:"):], rig.camera())
-    raise CameraSpecError(f"camera: expected 'sim' or 'watch:FOLDER', got {spec!r}")
+        folders = watch_folders(spec, rig.n_cameras)
+        return [FolderWatcherCamera(f, cam) for f, cam in zip(folders, rig.cameras())]
+    raise CameraSpecError(f"camera: expected 'sim' or 'watch:FOLDER[,FOLDER...]', got {spec!r}")
 
 
 def run_capture(out, material, rig_path=None, port=DEFAULT_GANTRY_URL, led_port=DEFAULT_LED_URL,
@@ -55,9 +85,11 @@ def run_capture(out, material, rig_path=None, port=DEFAULT_GANTRY_URL, led_port=
     resume : bool
         Keep the images already taken and take the rest.
     camera : str
-        ``"sim"`` (Mitsuba renders the emulated rig) or ``"watch:FOLDER"``.
+        ``"sim"`` (Mitsuba renders the emulated rig) or ``"watch:FOLDER"``; with several
+        cameras ``"watch:A,B"``, one folder per camera in camera order.
     reference : float or (r, g, b), optional
-        ``out`` is a white reference of this albedo: calibrate the LEDs from it.
+        ``out`` is a white reference of this albedo: calibrate the LEDs from it (from
+        the primary camera's images; the intensities then hold for every camera).
     calibration : path, optional
         A calibrated reference capture whose LED intensities this capture uses.
     """
@@ -84,15 +116,16 @@ def run_capture(out, material, rig_path=None, port=DEFAULT_GANTRY_URL, led_port=
         if lacking:
             raise FormatError(Path(calibration) / "manifest.json",
                               f"the calibration has no intensity for LED(s) {lacking}")
-    backend = build_camera(camera, rig, material, port, led_port)
+    backends = build_cameras(camera, rig, material, port, led_port)
     gantry = GrblGantry.from_rig(port, rig.gantry)
     leds = LedBoard.from_rig(led_port, rig.leds, rig.gantry)
-    session = CaptureSession(out, rig, backend, gantry, leds, material=str(material),
+    session = CaptureSession(out, rig, backends, gantry, leds, material=str(material),
                              led_intensity=led_intensity, calibration=cal,
                              ports={"gantry": port, "leds": led_port, "camera": camera},
                              progress=progress, on_image=on_image)
     manifest = session.run(resume=resume)
     if reference is not None:
-        cal = calibrate(out, manifest, reference, rig.led_count, rig.leds["level"])
+        primary = manifest if manifest.n_cameras == 1 else manifest.for_camera(0)
+        cal = calibrate(out, primary, reference, rig.led_count, rig.leds["level"])
         manifest = apply_calibration(out, cal, rig.led_count, rig.leds["level"])
     return manifest

@@ -13,15 +13,19 @@ is computed from the position the controller *reports*, never from the commanded
 
 File layout (all lengths in millimetres; see ``scenes/rig.json`` and docs/rig.md)::
 
-    format = "microfacet-rig", version = 1, name
+    format = "microfacet-rig", version = 1 or 2, name
     leds:    count, pitch_mm, height_mm, level (0-255), nominal_intensity_w_sr (RGB at
-             level 255), nominal_current_ma, disabled (list of LED indices)
+             level 255), nominal_current_ma, disabled (list of LED indices),
+             bar_width_mm, bar_thickness_mm, bar_margin_mm (the bar as a box, for the
+             occlusion test of microfacet.occlusion)
     gantry:  axis, travel_mm [lo, hi], start_mm, stop_mm, step_mm, feed_mm_min,
              origin_world_mm, tolerance_mm, response_timeout_s, poll_s, retries,
              homing_timeout_s
     camera:  width, height, fov_x_deg, elevation_deg, azimuth_deg, distance_mm,
              target_mm [x, y, z], exposures_s (list: HDR brackets), saturation,
-             spp, read_noise, shot_noise
+             spp, read_noise, shot_noise, name (optional)
+    cameras: (version 2, instead of camera) a list of such tables, one per camera;
+             the first is the primary camera (``RigConfig.camera()``)
     sample:  size_mm [x, y], texels [W, H]
     reference: albedo (number or RGB): the white diffuse target used for calibration
 """
@@ -39,9 +43,13 @@ import numpy as np
 
 from microfacet.capture import Camera, Sample
 from microfacet.errors import FormatError
+from microfacet.occlusion import (DEFAULT_BAR_MARGIN_MM, DEFAULT_BAR_THICKNESS_MM,
+                                  DEFAULT_BAR_WIDTH_MM)
 
 FORMAT_NAME = "microfacet-rig"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: The rig file versions this build reads (version 1 has a single ``camera`` table).
+READ_VERSIONS = (1, 2)
 
 #: The default rig description shipped with the project.
 DEFAULT_RIG = Path(__file__).resolve().parents[1] / "scenes" / "rig.json"
@@ -61,6 +69,9 @@ _SCHEMA = {
         "nominal_intensity_w_sr": ("rgb_or_float", False, 0.01),
         "nominal_current_ma": ("float", False, 20.0),
         "disabled": ("list_int", False, []),
+        "bar_width_mm": ("float", False, DEFAULT_BAR_WIDTH_MM),
+        "bar_thickness_mm": ("float", False, DEFAULT_BAR_THICKNESS_MM),
+        "bar_margin_mm": ("float", False, DEFAULT_BAR_MARGIN_MM),
     },
     "gantry": {
         "axis": ("str", False, "X"),
@@ -89,6 +100,7 @@ _SCHEMA = {
         "spp": ("int", False, 1),
         "read_noise": ("float", False, 0.0),
         "shot_noise": ("float", False, 0.0),
+        "name": ("str", False, ""),
     },
     "sample": {
         "size_mm": ("vec2", True, None),
@@ -98,7 +110,11 @@ _SCHEMA = {
         "albedo": ("rgb_or_float", False, 0.99),
     },
 }
-_TOP = {"format", "version", "name", *_SCHEMA}
+_TOP = {"format", "version", "name", "cameras", *_SCHEMA}
+# Keys added after version 1: left out of the digest while at their default, so a capture
+# begun with an older build still resumes.
+_ADDED_KEYS = {"leds": ("bar_width_mm", "bar_thickness_mm", "bar_margin_mm"),
+               "camera": ("name",)}
 
 
 def _check_value(kind, v):
@@ -143,6 +159,30 @@ def _parse_text(path: Path) -> dict:
         raise FormatError(path, f"not valid TOML ({e})") from e
 
 
+def _parse_section(where, tag: str, schema: dict, given) -> dict:
+    """One section (``tag`` names it in errors: "[leds]", "cameras[1]") with defaults."""
+    if not isinstance(given, dict):
+        raise FormatError(where, f"{tag} must be an object/table")
+    bad = sorted(set(given) - set(schema))
+    if bad:
+        raise FormatError(where, f"{tag} unknown key(s) {', '.join(bad)} "
+                                 f"(known: {', '.join(schema)})")
+    out = {}
+    for key, (kind, required, default) in schema.items():
+        if key not in given:
+            if required:
+                raise FormatError(where, f"{tag} {key} is missing")
+            out[key] = copy.deepcopy(default)
+            if kind == "rgb_or_float" and not isinstance(default, list):
+                out[key] = [float(default)] * 3
+            continue
+        v = _check_value(kind, given[key])
+        if isinstance(v, str) and kind != "str":
+            raise FormatError(where, f"{tag} {key}: {v} (got {given[key]!r})")
+        out[key] = v
+    return out
+
+
 @dataclass
 class RigConfig:
     """A validated rig description; ``data`` holds every section with defaults filled."""
@@ -161,52 +201,54 @@ class RigConfig:
 
     @classmethod
     def from_dict(cls, raw: dict, path=None) -> "RigConfig":
+        """Validate a parsed rig file (``path`` names it in errors); see the module
+        docstring for the layout. A ``camera`` table (version 1 or 2) or a ``cameras``
+        list (version 2) describes the cameras, never both."""
         where = Path(path) if path is not None else Path("<rig>")
         if not isinstance(raw, dict):
             raise FormatError(where, "a rig file holds one object/table at the top level")
         if raw.get("format") != FORMAT_NAME:
             raise FormatError(where, f"not a rig description (format {raw.get('format')!r}, "
                                      f"expected {FORMAT_NAME!r})")
-        if raw.get("version") != FORMAT_VERSION:
-            raise FormatError(where, f"unknown rig file version {raw.get('version')!r} "
-                                     f"(this build reads version {FORMAT_VERSION})")
+        version = raw.get("version")
+        if isinstance(version, bool) or version not in READ_VERSIONS:
+            raise FormatError(where, f"unknown rig file version {version!r} (this build "
+                                     f"reads versions {', '.join(map(str, READ_VERSIONS))})")
         unknown = sorted(set(raw) - _TOP)
         if unknown:
             raise FormatError(where, f"unknown section(s) {', '.join(unknown)} "
                                      f"(known: {', '.join(sorted(_TOP))})")
-        data = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": str(raw.get("name", ""))}
+        if "camera" in raw and "cameras" in raw:
+            raise FormatError(where, "gives both [camera] and cameras: describe one camera "
+                                     "with [camera] or every camera with the cameras list, "
+                                     "not both")
+        if "cameras" in raw and version < 2:
+            raise FormatError(where, "cameras (a list of cameras) needs \"version\": 2")
+        data = {"format": FORMAT_NAME, "version": version, "name": str(raw.get("name", ""))}
         for section, schema in _SCHEMA.items():
-            given = raw.get(section, {})
-            if not isinstance(given, dict):
-                raise FormatError(where, f"[{section}] must be an object/table")
-            bad = sorted(set(given) - set(schema))
-            if bad:
-                raise FormatError(where, f"[{section}] unknown key(s) {', '.join(bad)} "
-                                         f"(known: {', '.join(schema)})")
-            out = {}
-            for key, (kind, required, default) in schema.items():
-                if key not in given:
-                    if required:
-                        raise FormatError(where, f"[{section}] {key} is missing")
-                    out[key] = copy.deepcopy(default)
-                    if kind == "rgb_or_float" and not isinstance(default, list):
-                        out[key] = [float(default)] * 3
-                    continue
-                v = _check_value(kind, given[key])
-                if isinstance(v, str) and kind != "str":
-                    raise FormatError(where, f"[{section}] {key}: {v} (got {given[key]!r})")
-                out[key] = v
-            data[section] = out
+            if section == "camera" and "cameras" in raw:
+                cams = raw["cameras"]
+                if not isinstance(cams, list) or not cams:
+                    raise FormatError(where, "cameras must be a non-empty list of camera "
+                                             "tables")
+                data["cameras"] = [_parse_section(where, f"cameras[{k}]", schema, c)
+                                   for k, c in enumerate(cams)]
+                continue
+            data[section] = _parse_section(where, f"[{section}]", schema, raw.get(section, {}))
         cfg = cls(data, Path(path) if path is not None else None)
         cfg.validate(where)
         return cfg
+
+    def _camera_tags(self) -> list[str]:
+        return ["[camera]"] if "camera" in self.data else \
+            [f"cameras[{k}]" for k in range(len(self.data["cameras"]))]
 
     def validate(self, where) -> None:
         """Physical sanity of the description; errors name the file, the key and the fix."""
         def fail(msg):
             raise FormatError(where, msg)
 
-        L, G, C, S = (self.data[k] for k in ("leds", "gantry", "camera", "sample"))
+        L, G, S = (self.data[k] for k in ("leds", "gantry", "sample"))
         if L["count"] < 1:
             fail(f"[leds] count must be at least 1 (got {L['count']})")
         if L["pitch_mm"] <= 0:
@@ -225,6 +267,9 @@ class RigConfig:
                 fail(f"[leds] disabled LED {n} is not in 0..{L['count'] - 1}")
         if len(set(L["disabled"])) >= L["count"]:
             fail("[leds] every LED is disabled")
+        for k in ("bar_width_mm", "bar_thickness_mm", "bar_margin_mm"):
+            if L[k] < 0:
+                fail(f"[leds] {k} must be >= 0 (got {L[k]}; 0 bar_width_mm: no occlusion test)")
         if G["axis"] not in ("X", "Y", "Z"):
             fail(f"[gantry] axis must be X, Y or Z (got {G['axis']!r})")
         lo, hi = G["travel_mm"]
@@ -240,41 +285,48 @@ class RigConfig:
                 fail(f"[gantry] {k} must be positive (got {G[k]})")
         if G["retries"] < 0:
             fail("[gantry] retries must be >= 0")
-        if C["width"] < 1 or C["height"] < 1:
-            fail(f"[camera] width and height must be positive (got {C['width']} x {C['height']})")
-        if not 0 < C["fov_x_deg"] < 170:
-            fail(f"[camera] fov_x_deg must be in (0, 170) (got {C['fov_x_deg']})")
-        if not 0 < C["elevation_deg"] < 90:
-            fail(f"[camera] elevation_deg must be in (0, 90) (got {C['elevation_deg']})")
-        if 90 - C["elevation_deg"] < MIN_OBLIQUE_DEG:
-            fail(f"[camera] the camera looks almost straight down (elevation "
-                 f"{C['elevation_deg']}°): docs/method.md §4 needs an oblique view, at least "
-                 f"{MIN_OBLIQUE_DEG}° from the normal")
-        if C["distance_mm"] <= 0:
-            fail("[camera] distance_mm must be positive")
-        if not C["exposures_s"] or min(C["exposures_s"]) <= 0:
-            fail("[camera] exposures_s must be a non-empty list of positive times")
-        if C["saturation"] is not None and C["saturation"] <= 0:
-            fail("[camera] saturation must be positive (or null for none)")
-        if C["spp"] < 1:
-            fail("[camera] spp must be at least 1")
-        if C["read_noise"] < 0 or C["shot_noise"] < 0:
-            fail("[camera] read_noise and shot_noise must be >= 0")
         if min(S["size_mm"]) <= 0:
             fail(f"[sample] size_mm must be positive (got {S['size_mm']})")
         if min(S["texels"]) < 1:
             fail(f"[sample] texels must be positive (got {S['texels']})")
         if min(self.data["reference"]["albedo"]) <= 0 or max(self.data["reference"]["albedo"]) > 1:
             fail("[reference] albedo must be in (0, 1]")
+        names = [c["name"] for c in self.camera_cfgs if c["name"]]
+        if len(set(names)) != len(names):
+            fail(f"cameras: camera names must be unique (got {names})")
+        for index, (tag, C) in enumerate(zip(self._camera_tags(), self.camera_cfgs)):
+            self._validate_camera(fail, tag, C, self.camera(index), S)
+
+    @staticmethod
+    def _validate_camera(fail, tag, C, cam, S) -> None:
+        if C["width"] < 1 or C["height"] < 1:
+            fail(f"{tag} width and height must be positive (got {C['width']} x {C['height']})")
+        if not 0 < C["fov_x_deg"] < 170:
+            fail(f"{tag} fov_x_deg must be in (0, 170) (got {C['fov_x_deg']})")
+        if not 0 < C["elevation_deg"] < 90:
+            fail(f"{tag} elevation_deg must be in (0, 90) (got {C['elevation_deg']})")
+        if 90 - C["elevation_deg"] < MIN_OBLIQUE_DEG:
+            fail(f"{tag} elevation_deg: the camera looks almost straight down (elevation "
+                 f"{C['elevation_deg']}°): docs/method.md §4 needs an oblique view, at least "
+                 f"{MIN_OBLIQUE_DEG}° from the normal")
+        if C["distance_mm"] <= 0:
+            fail(f"{tag} distance_mm must be positive")
+        if not C["exposures_s"] or min(C["exposures_s"]) <= 0:
+            fail(f"{tag} exposures_s must be a non-empty list of positive times")
+        if C["saturation"] is not None and C["saturation"] <= 0:
+            fail(f"{tag} saturation must be positive (or null for none)")
+        if C["spp"] < 1:
+            fail(f"{tag} spp must be at least 1")
+        if C["read_noise"] < 0 or C["shot_noise"] < 0:
+            fail(f"{tag} read_noise and shot_noise must be >= 0")
         # The camera must see the whole sample (else some texels get no samples at all).
-        cam = self.camera()
         corners = np.array([[sx, sy, 0.0] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5)])
         corners[:, :2] *= np.asarray(S["size_mm"]) * 1e-3
         depth = (corners @ cam.rotation.T + cam.translation)[:, 2]
         px = cam.project(corners)
         if np.any(depth <= 0) or np.any(px < 0) or np.any(px[:, 0] > C["width"]) \
                 or np.any(px[:, 1] > C["height"]):
-            fail("[camera] the sample does not fit in the image (a corner projects to "
+            fail(f"{tag} the sample does not fit in the image (a corner projects to "
                  f"{np.round(px, 1).tolist()} in a {C['width']} x {C['height']} image): "
                  "widen fov_x_deg or move the camera back")
 
@@ -288,8 +340,18 @@ class RigConfig:
         return self.data["gantry"]
 
     @property
+    def camera_cfgs(self) -> list[dict]:
+        """Every camera's table (validated, defaults filled), the primary one first."""
+        return self.data["cameras"] if "cameras" in self.data else [self.data["camera"]]
+
+    @property
     def camera_cfg(self) -> dict:
-        return self.data["camera"]
+        """The primary camera's table."""
+        return self.camera_cfgs[0]
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.camera_cfgs)
 
     @property
     def led_count(self) -> int:
@@ -315,18 +377,25 @@ class RigConfig:
         level = self.leds["level"] if level is None else level
         return np.asarray(self.leds["nominal_intensity_w_sr"]) * (level / 255.0)
 
-    def camera(self) -> Camera:
-        """The oblique pinhole camera: on a sphere of radius distance_mm about target_mm,
-        at the given elevation above the sample plane and azimuth from +x."""
-        C = self.camera_cfg
+    def camera(self, index: int = 0) -> Camera:
+        """Camera ``index`` (default: the primary one) as a pinhole camera: on a sphere
+        of radius distance_mm about target_mm, at the given elevation above the sample
+        plane and azimuth from +x (docs/method.md §4)."""
+        C = self.camera_cfgs[index]
         el, az = math.radians(C["elevation_deg"]), math.radians(C["azimuth_deg"])
         target = np.asarray(C["target_mm"]) * 1e-3
         d = C["distance_mm"] * 1e-3
         origin = target + d * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
                                         math.sin(el)])
         sat = float("inf") if C["saturation"] is None else C["saturation"]
-        return Camera.look_at(origin, target, [0.0, 0.0, 1.0], C["fov_x_deg"], C["width"],
-                              C["height"], saturation=sat)
+        cam = Camera.look_at(origin, target, [0.0, 0.0, 1.0], C["fov_x_deg"], C["width"],
+                             C["height"], saturation=sat)
+        cam.name = C["name"]
+        return cam
+
+    def cameras(self) -> list[Camera]:
+        """Every camera of the rig, the primary one (:meth:`camera`) first."""
+        return [self.camera(k) for k in range(self.n_cameras)]
 
     def sample(self) -> Sample:
         S = self.data["sample"]
@@ -347,13 +416,35 @@ class RigConfig:
         return copy.deepcopy(self.data)
 
     def digest(self) -> str:
-        """A short hash of the description (a resumed capture must use the same rig)."""
-        return hashlib.sha256(json.dumps(self.data, sort_keys=True).encode()).hexdigest()[:16]
+        """A short hash of the description (a resumed capture must use the same rig).
+        Keys added after version 1 count only when they differ from their default, so
+        a version-1 description hashes as it always did."""
+        d = copy.deepcopy(self.data)
+        for section, keys in _ADDED_KEYS.items():
+            tables = d.get("cameras", []) if section == "camera" else []
+            tables += [d[section]] if section in d else []
+            for t in tables:
+                for k in keys:
+                    if k in t and t[k] == _SCHEMA[section][k][2]:
+                        del t[k]
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
     def with_overrides(self, **sections) -> "RigConfig":
-        """A copy with some keys replaced, e.g. ``with_overrides(camera={"width": 64})``
-        (validated again)."""
+        """A copy with some keys replaced, validated again: e.g.
+        ``with_overrides(camera={"width": 64})`` (every camera) or
+        ``with_overrides(cameras=[{}, {"elevation_deg": 75}])`` (camera by camera; an
+        entry beyond the existing cameras starts as a copy of the primary one, so this
+        turns a one-camera rig into a two-camera one)."""
         d = copy.deepcopy(self.data)
         for section, values in sections.items():
-            d.setdefault(section, {}).update(values)
+            if section == "cameras":
+                old = d.pop("cameras", None) or [d.pop("camera")]
+                d["cameras"] = [dict(old[k] if k < len(old) else old[0], **v)
+                                for k, v in enumerate(values)] + old[len(values):]
+                d["version"] = max(d["version"], 2)
+            elif section == "camera" and "cameras" in d:
+                for c in d["cameras"]:
+                    c.update(values)
+            else:
+                d.setdefault(section, {}).update(values)
         return RigConfig.from_dict(d, self.path)

@@ -4,7 +4,9 @@ The capture folder (microfacet.capture) gets
 
     img_NNNNN_sSSS_ledLL_eB.exr   one linear HDR image per plan entry, written atomically
                                   (temporary name + os.replace) with its metadata in the
-                                  EXR header (led, gantry_mm, light_position, exposure_s)
+                                  EXR header (led, gantry_mm, light_position, exposure_s);
+                                  img_NNNNN_sSSS_ledLL_cC_eB.exr with several cameras
+                                  (C: the camera, also in the header)
     journal.jsonl                 append-only: a header line, then one line per finished
                                   image (flushed and fsync'ed after the image is in place)
     manifest.json                 rewritten atomically every few seconds and at the end
@@ -100,7 +102,12 @@ def image_is_good(path: Path, shape) -> bool:
 
 
 class CaptureSession:
-    """Runs a rig's plan into a capture folder; see the module docstring."""
+    """Runs a rig's plan into a capture folder; see the module docstring.
+
+    ``camera`` is one camera backend (:mod:`rig.camera`) or a list of them, one per camera
+    of the rig in its order; each image is taken by the backend of its plan entry's
+    camera. ``backend`` is the primary camera's backend.
+    """
 
     def __init__(self, out, rig: RigConfig, camera, gantry, leds, material: str = "",
                  led_intensity: np.ndarray | None = None, calibration: dict | None = None,
@@ -108,7 +115,11 @@ class CaptureSession:
                  on_image=None):
         self.out = Path(out)
         self.rig = rig
-        self.backend = camera
+        self.backends = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+        if len(self.backends) != rig.n_cameras:
+            raise ValueError(f"the rig has {rig.n_cameras} camera(s) but {len(self.backends)} "
+                             "camera backend(s) were given")
+        self.backend = self.backends[0]
         self.gantry = gantry
         self.leds = leds
         self.material = str(material)
@@ -152,10 +163,11 @@ class CaptureSession:
                                       f"was captured with a different {what} "
                                       f"({header.get(key)!r}, now {mine[key]!r}); resume it "
                                       "with the original settings, or capture into a new folder")
-        shape = (self.backend.camera.height, self.backend.camera.width, 3)
+        shapes = [(b.camera.height, b.camera.width, 3) for b in self.backends]
         by_index = {e.index: e for e in self.plan}
         self.done = {i: im for i, im in done.items() if i in by_index and
-                     im.get("file") == by_index[i].file and image_is_good(self.out / im["file"], shape)}
+                     im.get("file") == by_index[i].file and
+                     image_is_good(self.out / im["file"], shapes[by_index[i].camera])}
         # Temporary files of writes a killed run never finished (microfacet.exr.atomic_path).
         for junk in list(self.out.glob(".img_*.tmp")) + list(self.out.glob(".manifest.json.*.tmp")):
             junk.unlink(missing_ok=True)
@@ -171,22 +183,26 @@ class CaptureSession:
             list(getattr(self.leds, "recoveries", []))
         complete = len(self.done) == len(self.plan)
         prov = {"software": "microfacet-synthesis rig", "material": self.material,
-                "camera_backend": self.backend.describe(), "started": self.started,
+                "camera_backend": (self.backend.describe() if len(self.backends) == 1 else
+                                   [b.describe() for b in self.backends]),
+                "started": self.started,
                 "updated": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "planned": len(self.plan), "captured": len(self.done), "complete": complete}
-        return Manifest(camera=self.backend.camera, sample=self.rig.sample(), images=images,
-                        calibration=self.calibration, rig=rig, provenance=prov)
+        return Manifest(cameras=[b.camera for b in self.backends], sample=self.rig.sample(),
+                        images=images, calibration=self.calibration, rig=rig, provenance=prov)
 
     # -- one image ---------------------------------------------------------------------------
     def take(self, e: PlanEntry, gantry_mm: float) -> dict:
         self.leds.light(e.led, self.level)
-        img = self.backend.capture(e.exposure_s, seed=e.index)
+        img = self.backends[e.camera].capture(e.exposure_s, seed=e.index)
         P = self.rig.light_position(gantry_mm, e.led)
         L = self.led_intensity[e.led] * (self.level / 255.0)
-        rec = CaptureImage(e.file, e.led, gantry_mm, P, L, e.exposure_s)
+        rec = CaptureImage(e.file, e.led, gantry_mm, P, L, e.exposure_s, e.camera)
         header = {"led": str(e.led), "gantry_mm": f"{gantry_mm:.4f}",
                   "light_position_m": " ".join(f"{v:.6f}" for v in P),
                   "exposure_s": f"{e.exposure_s:g}", "plan_index": str(e.index)}
+        if len(self.backends) > 1:
+            header["camera"] = str(e.camera)
         write_exr(self.out / e.file, {"RGB": img}, header=header)
         return rec.to_json()
 
@@ -208,7 +224,9 @@ class CaptureSession:
                 self.journal.append({"index": e.index, "image": rec})
                 self.done[e.index] = rec
                 bar.update(1)
-                bar.set_postfix_str(f"X={here[1]:.1f} mm LED {e.led}", refresh=False)
+                bar.set_postfix_str(f"X={here[1]:.1f} mm LED {e.led}"
+                                    + (f" cam {e.camera}" if len(self.backends) > 1 else ""),
+                                    refresh=False)
                 if self.on_image is not None:
                     self.on_image(e)
                 if time.monotonic() - last_save > self.checkpoint_s:
@@ -230,7 +248,7 @@ class CaptureSession:
 
 def check_capture(folder) -> Manifest:
     """The final integrity check: every planned image listed once, present, readable,
-    of the camera's size and finite. Returns the manifest; raises FormatError naming
+    of its own camera's size and finite. Returns the manifest; raises FormatError naming
     the first bad file (and how many are bad)."""
     folder = Path(folder)
     m = Manifest.load(folder)
@@ -247,10 +265,14 @@ def check_capture(folder) -> Manifest:
         raise FormatError(folder / "manifest.json",
                           f"{len(missing)} of {len(plan)} planned images are missing (first: "
                           f"{missing[0]}); run the capture again with --resume")
-    shape = (m.camera.height, m.camera.width, 3)
+    wrong = [p["file"] for p in plan if listed[p["file"]].camera != p.get("camera", 0)]
+    if wrong:
+        raise FormatError(folder / "manifest.json", f"{len(wrong)} image(s) name another camera "
+                                                    f"than the plan's, e.g. {wrong[0]}")
+    shapes = [(c.height, c.width, 3) for c in m.cameras]
     bad = []
     for im in m.images:
-        a = read_channel(folder / im.file, "RGB", shape)
+        a = read_channel(folder / im.file, "RGB", shapes[im.camera])
         if not np.all(np.isfinite(a)):
             bad.append(im.file)
     if bad:

@@ -1,9 +1,11 @@
 """Render a given manifest's images with Mitsuba (no controllers): the fitter's round
 trip uses this to simulate a capture for a list of light positions it already knows.
 
-Each image is the rig scene (:mod:`rig.scene`) lit by the image's point light, pixel
+Each image is the rig scene (:mod:`rig.scene`) seen by the image's camera (one compiled
+Mitsuba scene per camera of the manifest) and lit by the image's point light, pixel
 value = radiance × exposure_s, written atomically; the manifest is saved at the end.
-Images already present and readable are kept (resume).
+Images already present and readable are kept (resume). The LED bar is not rendered
+(:mod:`microfacet.occlusion` masks what it would hide).
 """
 from __future__ import annotations
 
@@ -31,20 +33,34 @@ def _bsdf_entry(bsdf) -> dict:
 def simulate_capture(folder, manifest: Manifest, bsdf, progress: bool = True, spp: int = 1,
                      resume: bool = True) -> Path:
     """Write ``folder``: one Mitsuba-rendered image per manifest entry, and the manifest.
-    ``bsdf``: a Mitsuba BSDF dictionary, a loaded mi.BSDF, or a --material spec."""
+
+    Parameters
+    ----------
+    folder : path
+        The capture folder to write (docs/method.md §4).
+    manifest : Manifest
+        The cameras, sample and light positions; each image is rendered from its own
+        camera (``image.camera``).
+    bsdf : dict, mi.BSDF or str
+        A Mitsuba BSDF dictionary, a loaded mi.BSDF, or a --material spec.
+    progress, spp, resume
+        Progress bar; samples per pixel; keep images already there and readable.
+    """
     from .camera import MitsubaRenderer
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    cam = manifest.camera
-    renderer = MitsubaRenderer(cam, manifest.sample, _bsdf_entry(bsdf), spp)
-    shape = (cam.height, cam.width, 3)
-    sat = cam.saturation
+    entry = _bsdf_entry(bsdf)
+    renderers = {}
     for k, im in enumerate(tqdm(manifest.images, desc="render capture", unit="img",
                                 disable=not progress)):
+        cam = manifest.cameras[im.camera]
         path = folder / im.file
-        if resume and image_is_good(path, shape):
+        if resume and image_is_good(path, (cam.height, cam.width, 3)):
             continue
-        img = renderer.radiance(im.light_position, im.intensity, seed=k) * im.exposure_s
+        if im.camera not in renderers:
+            renderers[im.camera] = MitsubaRenderer(cam, manifest.sample, entry, spp)
+        img = renderers[im.camera].radiance(im.light_position, im.intensity, seed=k) * im.exposure_s
+        sat = cam.saturation
         write_exr(path, {"RGB": np.minimum(img, sat) if np.isfinite(sat) else img})
     manifest.provenance = {**manifest.provenance, "renderer": "rig.simulate (Mitsuba)"}
     manifest.save(folder)

@@ -10,9 +10,17 @@ from rig.config import RigConfig
 _ids = itertools.count()
 
 
-def small_rig(tmp_path: Path, **over) -> Path:
+#: The second camera of the two-camera test rigs: steeper (75° elevation, same azimuth),
+#: its own size and a wider field of view so that the sample fits.
+STEEP_CAMERA = {"name": "steep", "elevation_deg": 75.0, "fov_x_deg": 11.0, "width": 80,
+                "height": 60}
+
+
+def small_rig(tmp_path: Path, cameras: list[dict] | None = None, **over) -> Path:
     """The default rig shrunk for tests: 6 LEDs, 3 gantry steps, a 64 x 48 camera, fast
-    driver polling. Keyword arguments override sections (dicts)."""
+    driver polling. Keyword arguments override sections (dicts). ``cameras``: write a
+    version-2 file with a ``cameras`` list, each entry the (overridden) camera table
+    updated by that dict, e.g. ``cameras=[{}, STEEP_CAMERA]``."""
     d = RigConfig.load().to_json()
     d["leds"].update(count=6, pitch_mm=16.0)
     d["gantry"].update(start_mm=20.0, stop_mm=100.0, step_mm=40.0, poll_s=0.01,
@@ -21,6 +29,10 @@ def small_rig(tmp_path: Path, **over) -> Path:
     d["sample"].update(texels=[8, 8])
     for section, values in over.items():
         d[section].update(values)
+    if cameras is not None:
+        base = d.pop("camera")
+        d["version"] = 2
+        d["cameras"] = [dict(base, **c) for c in cameras]
     path = tmp_path / f"rig_{next(_ids)}.json"
     path.write_text(json.dumps(d))
     return path

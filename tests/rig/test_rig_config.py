@@ -68,7 +68,7 @@ def test_toml_rig(tmp_path):
 
 BAD = [
     (lambda d: d.update(format="x"), "not a rig description"),
-    (lambda d: d.update(version=2), "unknown rig file version 2"),
+    (lambda d: d.update(version=3), "unknown rig file version 3"),
     (lambda d: d.update(lights={}), "unknown section"),
     (lambda d: d["leds"].pop("count"), r"\[leds\] count is missing"),
     (lambda d: d["leds"].update(colour=1), r"\[leds\] unknown key\(s\) colour"),
