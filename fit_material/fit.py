@@ -28,8 +28,11 @@ from .options import lobes_option
 @lobes_option
 @click.option("--eta", type=click.FloatRange(min=1.0), default=None,
               help="fix η instead of fitting it")
-@click.option("--pool-eta", is_flag=True,
-              help="one η for the whole sample (of one material): the median of a first per-texel search")
+@click.option("--pool-eta/--per-texel-eta", default=True, show_default=True,
+              help="one η per material, from the texels' summed misfits (the default), or each "
+                   "texel's own best η (which one camera cannot really fix)")
+@click.option("--eta-clusters", type=click.IntRange(min=1), default=1, show_default=True, metavar="K",
+              help="materials in the sample for --pool-eta (texels clustered by albedo and k_s)")
 @click.option("--grid", "grid_shape", type=(int, int), default=(32, 96), show_default=True,
               metavar="NTHETA NPHI", help="NDF table layout")
 @click.option("--no-synthesis", is_flag=True, help="keep the partial NDFs (fallback in unobserved bins)")
@@ -42,17 +45,17 @@ from .options import lobes_option
 @click.option("-j", "--jobs", type=click.IntRange(min=-1), default=1, show_default=True,
               help="chunks fitted at once, each in its own process (-1: one per core; "
                    "memory × jobs; see --chunk for how many chunks there are)")
-def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, grid_shape, no_synthesis,
+def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, eta_clusters, grid_shape, no_synthesis,
         strict, restart, keep_work, atoms, jobs):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
-    if pool_eta and eta is not None:
-        raise click.UsageError("--eta and --pool-eta exclude each other")
+    if eta is not None:
+        pool_eta = False          # a fixed η needs no search
     if jobs == 0:
         raise click.BadParameter("expected a number of processes ≥ 1, or -1 for one per core",
                                  param_hint="--jobs")
     try:
         r = fit_capture(capture, out, work=work, chunk=chunk, max_iter=max_iter, tol=tol, lobes=lobes,
-                        eta=eta, pool_eta=pool_eta, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
+                        eta=eta, pool_eta=pool_eta, eta_clusters=eta_clusters, grid=NDFGrid(*grid_shape), synthesis=not no_synthesis,
                         strict=strict, restart=restart, keep_work=keep_work, jobs=jobs, dictionary=atoms)
     except WorkerDied as e:
         raise click.ClickException(str(e)) from e
@@ -61,6 +64,9 @@ def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, grid_sha
     mat = r.material
     click.echo(f"wrote {out}: {mat.width}x{mat.height} texels, mean coverage {mat.coverage.mean():.1%}, "
                f"{mat.provenance['iterations']} iterations, {' + '.join(mat.provenance['stages'])}")
+    flagged = {k: v for k, v in mat.provenance["fit_flags"].items() if v}
+    if flagged:
+        click.echo("texels flagged (see quality.exr): " + ", ".join(f"{k} {v}" for k, v in flagged.items()))
     if "dictionary" in mat.provenance:
         d = mat.provenance["dictionary"]
         click.echo(f"dictionary: {d['atoms']} canonical NDFs, relative error {d['relative_error']:.1%}")

@@ -23,7 +23,7 @@ squared error of ρ·cos θ_i, i.e. of the image radiance up to the light's inte
 and 1/r², so the baselines are fitted to what the comparisons measure.
 
 Samples follow :class:`fitter.samples.TexelSamples`: ``wi`` (Q, N, 3) towards the
-lights, ``wo`` (N, 3) towards the camera, ``rho`` (Q, N, 3), ``valid`` (Q, N), and
+lights, ``wo`` (N, 3) or per sample (Q, N, 3) towards the camera, ``rho`` (Q, N, 3), ``valid`` (Q, N), and
 ``rows``/``cols`` (N,) naming the texels.
 """
 from __future__ import annotations
@@ -45,6 +45,12 @@ GGX_ETA_RANGE = (ops.ETA_FIT_RANGE[0], 4.0)
 
 def _unit(v):
     return v / np.maximum(np.sqrt(np.einsum("...i,...i->...", v, v)), 1e-12)[..., None]
+
+
+def _texels(wo, sel):
+    """The view directions of texels ``sel``: ``wo`` is (N, 3) for one camera, (Q, N, 3)
+    with one per sample (several cameras)."""
+    return wo[sel] if wo.ndim == 2 else wo[:, sel]
 
 
 def half_vectors(wi, wo):
@@ -169,28 +175,30 @@ class AnalyticBaseline:
         return np.concatenate([top, np.broadcast_to(spread[:, None], (len(spread), y.shape[1]))])
 
     @classmethod
-    def _take(cls, wi, rho, w2, k):
+    def _take(cls, wi, wo, rho, w2, k):
+        """``k`` samples per texel (:meth:`_subset`); ``wo`` follows where it is per sample."""
         idx = cls._subset(wi, rho, w2, k)
         if idx is None:
-            return wi, rho, w2
-        return (np.take_along_axis(wi, idx[..., None], 0), np.take_along_axis(rho, idx[..., None], 0),
+            return wi, wo, rho, w2
+        wo = wo if wo.ndim == 2 else np.take_along_axis(wo, idx[..., None], 0)
+        return (np.take_along_axis(wi, idx[..., None], 0), wo, np.take_along_axis(rho, idx[..., None], 0),
                 np.take_along_axis(w2, idx, 0))
 
     def _fit_chunk(self, wi, wo, rho, w2):
         """Coarse grid search on ``grid_samples`` samples per texel, then LM on
         ``lm_samples`` (the colours are solved on all samples afterwards)."""
         n = wi.shape[1]
-        gwi, grho, gw2 = self._take(wi, rho, w2, self.grid_samples)
+        gwi, gwo, grho, gw2 = self._take(wi, wo, rho, w2, self.grid_samples)
         cands = self._grid()
         best = np.full(n, np.inf)
         theta = np.repeat(cands[:1], n, axis=0)
         for c in cands:            # loop over candidates, vectorised over texels
-            rss = self._rss(gwi, wo, grho, gw2, np.repeat(c[None], n, axis=0))[2]
+            rss = self._rss(gwi, gwo, grho, gw2, np.repeat(c[None], n, axis=0))[2]
             better = rss < best
             best = np.where(better, rss, best)
             theta[better] = c
-        lwi, lrho, lw2 = self._take(wi, rho, w2, self.lm_samples)
-        return self._levenberg_marquardt(lwi, wo, lrho, lw2, theta)
+        lwi, lwo, lrho, lw2 = self._take(wi, wo, rho, w2, self.lm_samples)
+        return self._levenberg_marquardt(lwi, lwo, lrho, lw2, theta)
 
     def _levenberg_marquardt(self, wi, wo, rho, w2, theta):
         """Batched LM on the variable-projected residuals; texels that have converged
@@ -204,7 +212,7 @@ class AnalyticBaseline:
             a_idx = np.flatnonzero(active)
             if a_idx.size == 0:
                 break
-            awi, awo, arho, aw2 = wi[:, a_idx], wo[a_idx], rho[:, a_idx], w2[:, a_idx]
+            awi, awo, arho, aw2 = wi[:, a_idx], _texels(wo, a_idx), rho[:, a_idx], w2[:, a_idx]
             th, ra = theta[a_idx], r[a_idx]
             jac = np.empty(ra.shape + (p,))
             for j in range(p):     # forward differences, one parameter at a time
@@ -239,8 +247,8 @@ class AnalyticBaseline:
         thetas, albedo, ks, rss = [], [], [], []
         for a in range(0, n, self.chunk):   # bounded memory for any texel count
             s = slice(a, a + self.chunk)
-            theta = self._fit_chunk(wi[:, s], wo[s], rho[:, s], w2[:, s])
-            al, k, r = self._rss(wi[:, s], wo[s], rho[:, s], w2[:, s], theta)   # colours on all samples
+            theta = self._fit_chunk(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s])
+            al, k, r = self._rss(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s], theta)   # colours on all samples
             thetas.append(theta), albedo.append(al), ks.append(k), rss.append(r)
         theta = np.concatenate(thetas) if thetas else np.zeros((0, len(self.theta_names)))
         self.theta_ = theta
@@ -389,7 +397,9 @@ class AnisotropicGGX(AnalyticBaseline):
 
         Roughnesses are quantised on a log grid of step ``log_step`` (2%), and each
         distinct (α_u, α_v) pair is tabulated once; the fitted ψ is the texel's
-        rotation. Unfitted texels get the first table and zero reflectance.
+        rotation. Unfitted texels get the first table and zero reflectance. k_s is held
+        in [0, 1] like the fit's (:mod:`fitter.quality`): a k_s above 1 reflects more
+        than the light at normal incidence.
         """
         m = self.maps(height, width)
         q = np.round(np.log(np.stack([m["alpha_u"], m["alpha_v"]], -1).clip(ALPHA_MIN)) / log_step)
@@ -397,7 +407,7 @@ class AnisotropicGGX(AnalyticBaseline):
         alphas = np.exp(keys * log_step)
         tables = np.stack([grid.tabulate(analytic.make_ndf("ggx", au, av)) for au, av in alphas])
         return Material(grid=grid, ndf=tables, ndf_index=index.reshape(height, width),
-                        rotation=m["angle"], ks=m["ks"], eta=np.maximum(m["eta"], 1.0),
+                        rotation=m["angle"], ks=np.clip(m["ks"], 0.0, 1.0), eta=np.maximum(m["eta"], 1.0),
                         albedo=np.clip(m["albedo"], 0.0, 1.0),
                         provenance={"source": "baseline", "model": self.name,
                                     "alpha_log_step": log_step})

@@ -16,8 +16,9 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
 5. Iterate: σ(i_q), σ(o) from the current D, exactly as :class:`microfacet.brdf.BRDF`
    renders (:mod:`fitter.sigma`), re-estimate, until the table changes by less than ``tol``.
 6. k_s = ∫ P(h) (h·n) dω over the completed table; D = P / k_s.
-7. η: the largest η within ETA_TOLERANCE of the best misfit of the prior above the noise
-   floor, searched over ops.ETA_FIT_RANGE = [1.2, 20] (:mod:`fitter.eta_search`).
+7. η: the best misfit of the prior over ops.ETA_FIT_RANGE = [1.2, 20]
+   (:mod:`fitter.eta_search`), per texel; the pipeline pools it over the texels of a
+   material (:mod:`fitter.eta_pool`, given here as a fixed ``eta``).
 
 The iteration runs in rounds: round 0 at η = ETA_START, then ``eta_rounds`` times an η
 search and the iteration at that η. A round starts from a :class:`_Start` and returns a
@@ -42,8 +43,9 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
-from .eta_search import ETA_TOLERANCE, search_eta
-from .prior import LobeFit, fit_prior, noise_misfit, signal_weight, slope_features
+from .eta_search import eta_candidates, prior_misfits, search_eta
+from .prior import LobeFit, fit_prior, signal_weight, slope_features
+from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
 from .splat import FILL_RASTER, Splat, disk_stencil, observed_region, splat_and_fill
@@ -60,6 +62,7 @@ class _ChunkInputs:
     rho: np.ndarray         # (Q, N, 3)
     valid: np.ndarray       # (Q, N)
     cos_d: np.ndarray       # (Q, N)
+    cos_i: np.ndarray       # (Q, N) n·i, the radiance weight of a sample
     feats_t: np.ndarray     # (N, Q, 6)
     feats_q: np.ndarray     # (Q, N, 6)
     cos4: np.ndarray        # (Q, N)
@@ -97,7 +100,7 @@ class _Round:
     diffuse: np.ndarray     # (N, 3) a_d/π
     ks: np.ndarray          # (N, 3)
     lobe: LobeFit           # the prior
-    sigma: tuple            # σ(i) (Q, N), σ(o) (N,) of the iteration
+    sigma: tuple            # σ(i) (Q, N), σ(o) (1, N) or (Q, N) of the iteration
     p: np.ndarray           # (Q, N) P = k_s F̂ D at the samples
     e: np.ndarray           # (Q, N) E = P / F̂ = k_s D at the samples
     prior_s: np.ndarray     # (Q, N) the prior's E at the samples
@@ -141,8 +144,8 @@ class PartialNDFFit:
     diffuse : {"prior", "percentile"}
         "prior": a_d from the prior's residual (docs/method.md §5.2 made exact);
         "percentile": the paper's low percentile only (biased high by the lobe's tails).
-    eta_tolerance : float
-        The misfit tolerance of the η choice (ETA_TOLERANCE; 0 = best fit).
+    eta_misfit : bool
+        Also record each texel's misfit on the common η grid, for :mod:`fitter.eta_pool`.
     diffuse_start : {"ggx", "percentile"}
         The first a_d of single-lobe texels (:func:`fitter.diffuse.initial_diffuse`;
         with "auto" lobes, set when the count is chosen).
@@ -169,6 +172,10 @@ class PartialNDFFit:
         search).
     n_iter_ : int
         Iterations run (max over chunks).
+    residual_ : (N,)
+        The relative residual on each texel's samples (:func:`fitter.quality.relative_residual`).
+    eta_misfit_ : (N, n_eta)
+        With ``eta_misfit``: the misfit at each η of :func:`~fitter.eta_search.eta_candidates`.
     """
 
     def __init__(self, grid: NDFGrid = DEFAULT_GRID, max_iter: int = 30, tol: float = 1e-4,
@@ -176,15 +183,14 @@ class PartialNDFFit:
                  raster: int = 32, close: int = 1, init=None, eta=None, min_samples: int = 16,
                  lobes: int | str = 1, sweeps: int = 10, warm_sweeps: int = 6,
                  dim_fraction: float = 0.25, eta_rounds: int = 2, diffuse: str = "prior",
-                 eta_tolerance: float = ETA_TOLERANCE, diffuse_start: str = "ggx",
-                 progress: bool = False):
+                 eta_misfit: bool = False, diffuse_start: str = "ggx", progress: bool = False):
         self.grid, self.max_iter, self.tol = grid, max_iter, tol
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
         self.raster, self.close, self.init, self.eta = raster, close, init, eta
         self.min_samples, self.lobes = min_samples, lobes
         self.sweeps, self.warm_sweeps = sweeps, warm_sweeps
         self.dim_fraction, self.eta_rounds, self.diffuse = dim_fraction, eta_rounds, diffuse
-        self.eta_tolerance, self.diffuse_start, self.progress = eta_tolerance, diffuse_start, progress
+        self.eta_misfit, self.diffuse_start, self.progress = eta_misfit, diffuse_start, progress
 
     def _validate(self):
         if not (isinstance(self.max_iter, (int, np.integer)) and self.max_iter >= 1):
@@ -223,6 +229,8 @@ class PartialNDFFit:
         self.eta_, self.ok_ = np.zeros(n), np.zeros(n, bool)
         self.lobe_ = np.zeros((n, 2 if self.lobes == "auto" else self.lobes, 6))
         self.lobe_count_ = np.zeros(n, np.int64)
+        self.residual_ = np.zeros(n)
+        self.eta_misfit_ = np.zeros((n, self.n_eta if self.eta_misfit else 0))
         histories, self.phase_histories_ = [], []
         fixed = None if self.eta is None else np.broadcast_to(np.asarray(self.eta, np.float64), (n,))
         starts = range(0, n, self.chunk)
@@ -260,14 +268,15 @@ class PartialNDFFit:
         surface."""
         g = self.grid
         wi, wo = s.wi.astype(np.float64), s.wo.astype(np.float64)
-        h = unit(wi + wo[None])                                   # docs/method.md §1
+        wo = wo[None] if wo.ndim == 2 else wo                     # one view, or one per sample
+        h = unit(wi + wo)                                         # docs/method.md §1
         cos_d = np.sum(wi * h, axis=-1)
         valid = s.valid & (wi[..., 2] > 0) & (h[..., 2] > 0)
         feats, cos4 = slope_features(h)
         idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
         splat = Splat((idx, w), g.size)
         return _ChunkInputs(
-            rho=s.rho.astype(np.float64), valid=valid, cos_d=cos_d,
+            rho=s.rho.astype(np.float64), valid=valid, cos_d=cos_d, cos_i=np.maximum(wi[..., 2], 0.0),
             feats_t=np.ascontiguousarray(feats.transpose(1, 0, 2)), feats_q=feats, cos4=cos4,
             splat=splat, sigma=SigmaLookup(g, wi, wo),
             region=observed_region(g, h, valid, self.raster, self.close),
@@ -303,9 +312,8 @@ class PartialNDFFit:
                                                    use_ggx=self.diffuse_start == "ggx")
                 hold, diffuse = hold_broad(r.lobe, single, diffuse, ggx)
                 _, _, p = _specular(c, diffuse, *r.sigma)
-        floor = noise_misfit(r.e, r.prior_s, signal_weight(c.valid, r.e))
         eta = search_eta(lambda e: self._prior(c, e, r.lobe, counts, search=True).residual,
-                         c.cos_d, p, r.start.eta, floor, self.n_eta, self.eta_tolerance, coarse=first)
+                         c.cos_d, p, r.start.eta, self.n_eta, coarse=first)
         return _Start(eta, counts, ggx, hold, diffuse, r.tables, r.lobe, r.tables)
 
     def _round(self, c: _ChunkInputs, start: _Start) -> _Round:
@@ -315,7 +323,7 @@ class PartialNDFFit:
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, start.eta[None])     # η is held
         changes = []
         for _ in range(self.max_iter):
-            sigma = (np.ones((q, n)), np.ones(n)) if tables is None else c.sigma(tables)
+            sigma = (np.ones((q, n)), np.ones((1, n))) if tables is None else c.sigma(tables)
             spec, y, p = _specular(c, diffuse, *sigma)
             e = p / fres                                                    # k_s D at the samples
             lobe = self._prior(c, e, lobe, start.counts)
@@ -328,7 +336,7 @@ class PartialNDFFit:
             ks = ks_y[:, None] * chroma
             if self.diffuse == "prior":
                 # k_s = 1: the prior's E is k_s D already
-                spec_y = ops.specular_brdf(1.0, fres, prior_s, sigma[0], sigma[1][None])
+                spec_y = ops.specular_brdf(1.0, fres, prior_s, *sigma)
                 diffuse = np.where(start.hold[:, None], diffuse,
                                    prior_diffuse(c.rho, c.valid, spec_y, chroma, self.dim_fraction))
             if changes and changes[-1] < self.tol:
@@ -347,6 +355,14 @@ class PartialNDFFit:
         self.ok_[sel] = ok
         self.lobe_[sel] = r.lobe.beta
         self.lobe_count_[sel] = r.lobe.counts if r.lobe.counts is not None else np.full(n, r.lobe.beta.shape[1])
+        self.residual_[sel] = np.where(ok, relative_residual(
+            c.rho, c.valid, c.cos_i, ops.fresnel_normalised(ops.NP, c.cos_d, r.start.eta[None]),
+            c.splat.gather(r.tables), r.sigma, r.diffuse, r.ks), np.inf)
+        if self.eta_misfit:
+            t = np.repeat(np.log(eta_candidates(self.n_eta) - 1.0)[:, None], n, 1)
+            misfit = prior_misfits(lambda e: self._prior(c, e, r.lobe, r.start.counts, search=True).residual,
+                                   c.cos_d, r.p, t)
+            self.eta_misfit_[sel] = misfit.T
 
     # -- the steps -------------------------------------------------------------------------
     def _normalised(self, tables, n):
@@ -400,7 +416,7 @@ def _specular(c: _ChunkInputs, diffuse, sig_i, sig_o):
     """ρ_s (Q, N, 3), its luminance Y and P = 4 Y σ(i) σ(o) = k_s F̂ D at the samples
     (docs/method.md §5.3-5.4)."""
     spec, y = specular_part(c.rho, c.valid, diffuse)
-    return spec, y, 4.0 * y * sig_i * sig_o[None]
+    return spec, y, 4.0 * y * sig_i * sig_o
 
 
 def _relative_change(tables, previous) -> float:

@@ -46,7 +46,9 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import Material, observed_fraction
 
 from . import heap
+from .eta_pool import pool_over_materials
 from .partial import PartialNDFFit, refit
+from .quality import bounded_parameters, flag_counts
 from .samples import extract_samples, merge_exclusions, summarize_exclusions
 
 #: The documented fallback in unobserved bins (docs/fitting.md, "The shape prior").
@@ -58,7 +60,7 @@ class WorkerDied(RuntimeError):
     stage, what to do and where the finished chunks are kept."""
 
 
-_ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "history")
+_ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "residual", "eta_misfit", "history")
 
 
 def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
@@ -158,9 +160,13 @@ def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict,
     report. A checkpoint is named by its texel range, so one written with another
     ``chunk`` is never mistaken for this one's."""
     from tqdm import tqdm
+    def own(a, b):          # a per-texel η map is cut to the chunk's texels
+        eta = options.get("eta")
+        return {**options, "eta": eta[a:b]} if isinstance(eta, np.ndarray) else options
+
     chunks = [ChunkJob(stage, capture, manifest, slice(a, min(a + chunk, n)),
-                     work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, options, strict,
-                     None if completed is None else completed[a:a + chunk])
+                       work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, own(a, a + chunk), strict,
+                       None if completed is None else completed[a:a + chunk])
               for a in range(0, n, chunk)]
     todo = [c for c in chunks if not c.checkpoint.is_file()]
     with tqdm(total=len(chunks), initial=len(chunks) - len(todo), unit="chunk", disable=not progress,
@@ -209,21 +215,14 @@ class FitResult:
     stats: dict
 
 
-def pooled_eta(eta, ok) -> float:
-    """One η for a sample of one material: the median of the per-texel η of the fitted
-    texels ``ok``, taken in log(η − 1), the scale of the η search
-    (:func:`fitter.eta_search.eta_candidates`)."""
-    e = np.asarray(eta, np.float64)[np.asarray(ok, bool)]
-    if e.size == 0:
-        raise ValueError("no texel could be fitted, so there is no η to pool")
-    return float(1.0 + np.exp(np.median(np.log(np.maximum(e - 1.0, 1e-9)))))
-
-
 def _texel_maps(res, w, h, confidence=None) -> dict:
-    """k_s, η, albedo (of a stage's result) and synthesis ``confidence`` as the
-    material's (H, W) maps."""
-    return dict(ks=np.maximum(res["ks"], 0.0).reshape(h, w, 3), eta=np.maximum(res["eta"], 1.0).reshape(h, w),
-                albedo=np.clip(res["albedo"], 0.0, 1.0).reshape(h, w, 3),
+    """k_s, η, albedo (of a stage's result), held to physics with their flags
+    (:func:`fitter.quality.bounded_parameters`), the fit's residual and synthesis
+    ``confidence`` as the material's (H, W) maps."""
+    ks, albedo, eta, flags = bounded_parameters(res["ks"], res["albedo"], res["eta"], res["ok"], res["residual"])
+    residual = np.nan_to_num(np.asarray(res["residual"], np.float64), nan=0.0, posinf=0.0)
+    return dict(ks=ks.reshape(h, w, 3), eta=eta.reshape(h, w), albedo=albedo.reshape(h, w, 3),
+                fit_residual=residual.reshape(h, w), fit_flags=flags.reshape(h, w),
                 confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w))
 
 
@@ -253,7 +252,7 @@ def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=Non
 
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
-                pool_eta: bool = False, synthesis: bool = True, strict: bool = False,
+                pool_eta: bool = True, eta_clusters: int = 1, synthesis: bool = True, strict: bool = False,
                 restart: bool = False, keep_work: bool = False, jobs: int = 1,
                 dictionary: int | None = None, progress: bool = True) -> FitResult:
     """Fit the capture folder ``capture`` and write the material folder ``out``: the
@@ -282,7 +281,12 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
     grid : NDFGrid
         The NDF table layout.
     pool_eta : bool
-        Hold one η for every texel: :func:`pooled_eta` of a first per-texel pass.
+        One η per material (the default): a first pass records each texel's misfit over
+        η, and the texels of each material share the η of their summed misfits
+        (:func:`fitter.eta_pool.pool_over_materials`). Otherwise each texel's own best η,
+        which with one camera only the shape prior decides (docs/method.md §4).
+    eta_clusters : int
+        Materials in the sample, for ``pool_eta`` (texels clustered by albedo and k_s).
     synthesis : bool
         Complete the NDFs by synthesis (docs/method.md §6) and refit.
     strict : bool
@@ -315,20 +319,21 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
     manifest = Manifest.load(capture)
     w, h = manifest.sample.texels
     n = w * h
-    options = {"max_iter": max_iter, "tol": tol, "lobes": lobes, "eta": eta,
-               "pool_eta": pool_eta, "grid": grid.to_json(), "strict": strict}
+    options = {"max_iter": max_iter, "tol": tol, "lobes": lobes, "eta": eta, "pool_eta": pool_eta,
+               "eta_clusters": eta_clusters, "grid": grid.to_json(), "strict": strict}
     work = Path(work) if work else out.parent / f".{out.name}.work"
     _prepare_work(work, _work_key(capture, manifest, options), restart)
     kw = dict(max_iter=max_iter, tol=tol, lobes=lobes, eta=eta, chunk=chunk)
 
-    def run(stage, completed=None):
-        return _run_chunks(stage, capture, manifest, work, n, chunk, grid, dict(kw), strict, jobs,
+    def run(stage, completed=None, **extra):
+        return _run_chunks(stage, capture, manifest, work, n, chunk, grid, {**kw, **extra}, strict, jobs,
                            progress, completed)
 
     stats = {}
     if pool_eta:
-        search, _ = run("eta-search")
-        kw["eta"] = options["pooled_eta"] = stats["pooled_eta"] = pooled_eta(search["eta"], search["ok"])
+        search, _ = run("eta-search", eta_misfit=True)
+        kw["eta"], clusters = pool_over_materials(search, eta_clusters)
+        stats["pooled_eta"] = options["pooled_eta"] = clusters
     first, exclusions = run("fit")
     stats["iterations"] = len(first["history"])
     partial = _material(grid, first, w, h, provenance={"stage": "partial", "capture": str(capture)})
@@ -350,6 +355,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         "iterations": len(res["history"]),
         "history": [float(x) for x in res["history"]],
         "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
+        "fit_flags": flag_counts(_texel_maps(res, w, h)["fit_flags"]),
         "exclusions": summarize_exclusions(exclusions)}
     if dictionary:
         mat = _dictionary_material(grid, res, w, h, dictionary, confidence, provenance, progress)

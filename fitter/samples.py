@@ -50,8 +50,10 @@ from microfacet.radiometry import brdf_from_radiance, light_directions, view_dir
 class TexelSamples:
     """BRDF samples of N texels under Q lights, in the texel frame (= world frame).
 
-    ``wi`` (Q, N, 3) towards the lights, ``wo`` (N, 3) towards the camera, ``rho``
-    (Q, N, 3) BRDF values, ``valid`` (Q, N) which samples may be used.
+    ``wi`` (Q, N, 3) towards the lights; ``wo`` towards the camera: (N, 3) when one
+    camera took every sample, (Q, N, 3) when each sample has its own (several cameras,
+    :func:`join_samples`); ``rho`` (Q, N, 3) BRDF values, ``valid`` (Q, N) which samples
+    may be used.
     """
 
     rows: np.ndarray
@@ -72,8 +74,23 @@ class TexelSamples:
 
     def subset(self, sel) -> "TexelSamples":
         """The samples of texels ``sel`` (a slice or index array)."""
-        return TexelSamples(self.rows[sel], self.cols[sel], self.wi[:, sel], self.wo[sel],
+        wo = self.wo[sel] if self.wo.ndim == 2 else self.wo[:, sel]
+        return TexelSamples(self.rows[sel], self.cols[sel], self.wi[:, sel], wo,
                             self.rho[:, sel], self.valid[:, sel], self.exclusions)
+
+
+def join_samples(parts: list[TexelSamples]) -> TexelSamples:
+    """The samples of the same texels from several cameras as one set: the lights of each
+    part one after the other, every sample with its own view direction (Q, N, 3)."""
+    if len(parts) == 1:
+        return parts[0]
+    wo = np.concatenate([np.broadcast_to(p.wo, p.wi.shape) if p.wo.ndim == 2 else p.wo for p in parts])
+    exclusions = parts[0].exclusions
+    for p in parts[1:]:
+        exclusions = merge_exclusions(exclusions, p.exclusions)
+    return TexelSamples(parts[0].rows, parts[0].cols, np.concatenate([p.wi for p in parts]), wo,
+                        np.concatenate([p.rho for p in parts]), np.concatenate([p.valid for p in parts]),
+                        exclusions)
 
 
 def texel_indices(manifest: Manifest, texels=None) -> tuple[np.ndarray, np.ndarray]:
@@ -94,9 +111,8 @@ def camera_manifest(manifest: Manifest, camera: int | None = None) -> Manifest:
     n = manifest.n_cameras
     if camera is None:
         if n > 1:
-            raise ValueError(f"the capture has {n} cameras: pass camera=k (0..{n - 1}) to "
-                             "take one camera's samples (a joint fit of several cameras is "
-                             "not implemented yet)")
+            raise ValueError(f"the capture has {n} cameras: pass camera=k (0..{n - 1}) for one "
+                             "camera's manifest")
         return manifest
     if isinstance(camera, bool) or not isinstance(camera, (int, np.integer)) or not 0 <= camera < n:
         raise ValueError(f"camera must be an index in 0..{n - 1} (got {camera!r})")
@@ -154,7 +170,8 @@ def extract_samples(folder, manifest: Manifest | None = None, texels=None, stric
         Show a progress bar while reading.
     camera : int, optional
         Only this camera's images (Q = its image count, ``wo`` its view directions).
-        Required for a capture with several cameras; ``None`` on a one-camera capture.
+        ``None``: every camera's, joined (:func:`join_samples`; ``wo`` per sample when
+        there are several).
 
     Returns
     -------
@@ -163,6 +180,9 @@ def extract_samples(folder, manifest: Manifest | None = None, texels=None, stric
     """
     folder = Path(folder)
     manifest = Manifest.load(folder) if manifest is None else manifest
+    if camera is None and manifest.n_cameras > 1:
+        return join_samples([extract_samples(folder, manifest, texels, strict, min_image_fraction,
+                                             progress, camera=k) for k in range(manifest.n_cameras)])
     manifest = camera_manifest(manifest, camera)
     cam = manifest.camera
     rows, cols = texel_indices(manifest, texels)
@@ -265,6 +285,9 @@ def reference_samples(manifest: Manifest, material, texels=None,
     Every sample is valid (no exclusions, not even LED-bar occlusion); ``camera`` as in
     :func:`extract_samples`."""
     from microfacet.brdf import BRDF
+    if camera is None and manifest.n_cameras > 1:
+        return join_samples([reference_samples(manifest, material, texels, k)
+                             for k in range(manifest.n_cameras)])
     manifest = camera_manifest(manifest, camera)
     rows, cols = texel_indices(manifest, texels)
     _, wi, _, wo = texel_geometry(manifest, rows, cols)

@@ -33,7 +33,10 @@ class SigmaLookup:
     """
 
     def __init__(self, grid: NDFGrid, wi, wo, sigma_grid: NDFGrid = SIGMA_GRID):
-        k = np.concatenate([wi, wo[None]], axis=0)                    # (Q+1, N, 3)
+        # one view: σ(o) once per texel, (1, N, 3); several cameras: one per sample
+        wo = wo[None] if wo.ndim == 2 else wo
+        self.q = len(wi)
+        k = np.concatenate([wi, wo], axis=0)                          # (Q + 1 or 2Q, N, 3)
         idx, self.w = ops.bilinear_stencil(ops.NP, *sigma_grid.continuous_coords(k),
                                            sigma_grid.n_theta, sigma_grid.n_phi)
         idx = np.stack(idx)                                           # (4, Q+1, N)
@@ -42,8 +45,9 @@ class SigmaLookup:
         self.S = _sigma_matrix(grid, sigma_grid)[used]                # (U, size)
 
     def __call__(self, tables):
-        """σ(i) (Q, N) and σ(o) (N,) for flat tables (N, size)."""
+        """σ(i) (Q, N) and σ(o) ((1, N) for one view, (Q, N) per sample) for flat
+        tables (N, size)."""
         cells = tables.astype(np.float32) @ self.S.T                  # (N, U)
         n = np.arange(cells.shape[0])[None, :]
         s = sum(wk * cells[n, ik] for ik, wk in zip(self.idx, self.w)).astype(np.float64)
-        return s[:-1], s[-1]
+        return s[:self.q], s[self.q:]

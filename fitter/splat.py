@@ -57,6 +57,12 @@ class Splat:
         """The summed weights alone (N, size), as :meth:`__call__` returns them."""
         return self._sum(self.w * np.tile(np.ravel(weights), 4))
 
+    def gather(self, tables):
+        """The adjoint of splatting: flat tables (N, size) interpolated bilinearly at the
+        samples, (Q, N) (the lookup ``eval`` makes, on the stencil's own cells)."""
+        taps = np.asarray(tables, np.float64).ravel()[self.flat] * self.w
+        return taps.reshape(4, -1, self.n).sum(0)
+
     def _sum(self, stencil_values):
         return np.bincount(self.flat, stencil_values, self.n * self.size).reshape(self.n, self.size)
 

@@ -11,6 +11,9 @@
     albedo.exr        per texel: diffuse albedo a_d (RGB)
     coverage.exr      per texel: fraction of NDF bins observed (channel "coverage")
     confidence.exr    optional, per texel: synthesis confidence in [0, 1]
+    quality.exr       optional, per texel: the fit's relative residual on its own samples
+                      (channel "residual") and what the data could not determine (UINT
+                      channel "flags", the bits of :data:`FIT_FLAGS`)
 
 Texel (row, col) covers uv ∈ [col/W, (col+1)/W) × [row/H, (row+1)/H), row 0 being the
 first row of each EXR (Mitsuba's bitmap convention). The NDF of texel x is
@@ -27,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FormatError
-from .exr import read_channel, read_exr, write_exr
+from .exr import read_channel, read_channels, read_exr, write_exr
 from .files import read_format_json, replace_folder
 from .grid import NDFGrid
 
@@ -42,6 +45,28 @@ CONVENTIONS = {
     "brdf": "a_d/pi + k_s F(i.h; eta)/F(1; eta) D(h) / (4 sigma(i) sigma(o))",
     "unobserved_bins": "tables hold a value in every bin; 'observed' says which were measured",
 }
+
+#: The bits of a fitted texel's ``fit_flags``: what its data could not determine, or where
+#: the fit had to fall back to something safe (docs/material-folder.md).
+FIT_FLAGS = {
+    "no_fit": 1,             # too few usable samples: a safe default lobe, k_s = 0
+    "ks_bounded": 2,         # k_s came out above 1 in some channel and was held at 1
+    "albedo_bounded": 4,     # a_d came out outside [0, 1] and was held there
+    "eta_at_bound": 8,       # η ran to an end of its search range: the data do not fix it
+    "poor_fit": 16,          # the model misses the texel's own samples (residual above POOR_FIT)
+    "nonfinite": 32,         # a value was NaN or Inf and was replaced
+}
+
+#: Relative residual (RMS of the model's error over RMS of the samples) above which a
+#: texel is flagged ``poor_fit``: the model explains less than about 95 % of the samples'
+#: energy there.
+POOR_FIT = 0.25
+
+
+def flag_names(flags) -> list[str]:
+    """The names of the bits set in one texel's ``fit_flags`` value."""
+    return [n for n, b in FIT_FLAGS.items() if int(flags) & b]
+
 
 _MAPS = {  # file, channel, trailing shape
     "ndf_index": ("index.exr", "index", ()),
@@ -65,7 +90,37 @@ def observed_fraction(observed, chunk: int = 8192) -> np.ndarray:
 
 @dataclass
 class Material:
-    """A spatially varying tabulated microfacet material (docs/method.md §2)."""
+    """A spatially varying tabulated microfacet material (docs/method.md §2; on disk,
+    docs/material-folder.md).
+
+    Parameters
+    ----------
+    grid : NDFGrid
+        The layout of every NDF table.
+    ndf : ndarray, (K, n_theta, n_phi)
+        The K tables, normalised so that ∫ D (h·n) dω = 1.
+    ndf_index : ndarray of int, (H, W)
+        The table of each texel.
+    rotation : float or ndarray, (H, W)
+        Each texel's table turned about n, radians: D_x(h) = D_index(R_z(−angle) h).
+    ks, albedo : ndarray, (H, W, 3)
+        The specular reflectance k_s and the diffuse albedo a_d, in [0, 1].
+    eta : float or ndarray, (H, W)
+        The index of refraction of the normalised Fresnel term, ≥ 1.
+    coverage : ndarray, (H, W), optional
+        The fraction of each texel's bins that were observed (default: from ``observed``,
+        else 1).
+    observed, synthesized : ndarray of bool, (K, n_theta, n_phi), optional
+        Per bin: measured, and filled by synthesis.
+    confidence : ndarray, (H, W), optional
+        Synthesis confidence in [0, 1].
+    fit_residual : ndarray, (H, W), optional
+        The fit's relative residual on each texel's own samples.
+    fit_flags : ndarray of int, (H, W), optional
+        What each texel's data could not determine (bits of :data:`FIT_FLAGS`).
+    provenance : dict
+        How the material was made (written to material.json).
+    """
 
     grid: NDFGrid
     ndf: np.ndarray                 # (K, n_theta, n_phi), normalised tables
@@ -78,6 +133,8 @@ class Material:
     observed: np.ndarray | None = None      # (K, n_theta, n_phi) bool
     synthesized: np.ndarray | None = None   # (K, n_theta, n_phi) bool
     confidence: np.ndarray | None = None    # (H, W) in [0, 1]
+    fit_residual: np.ndarray | None = None  # (H, W) ≥ 0
+    fit_flags: np.ndarray | None = None     # (H, W) bits of FIT_FLAGS
     provenance: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -95,6 +152,10 @@ class Material:
                              if self.observed is not None and in_range
                              else np.ones((h, w), np.float32))  # validate() reports bad indices
         self.coverage = np.asarray(self.coverage, np.float32)
+        if self.fit_residual is not None:
+            self.fit_residual = np.asarray(self.fit_residual, np.float32)
+        if self.fit_flags is not None:
+            self.fit_flags = np.asarray(self.fit_flags).astype(np.int64)
 
     @property
     def width(self) -> int:
@@ -142,8 +203,8 @@ class Material:
             a = getattr(self, name)
             if not np.all(np.isfinite(a)):
                 fail(fname, "contains NaN or Inf")
-        if np.any(self.ks < 0):
-            fail("ks.exr", "k_s is negative")
+        if np.any(self.ks < 0) or np.any(self.ks > 1):
+            fail("ks.exr", f"k_s outside [0, 1] ({self.ks.min():g}..{self.ks.max():g})")
         if np.any(self.albedo < 0) or np.any(self.albedo > 1):
             fail("albedo.exr", f"albedo outside [0, 1] ({self.albedo.min():g}..{self.albedo.max():g})")
         if np.any(self.eta < 1):
@@ -154,6 +215,10 @@ class Material:
                 fail("ndf.exr", f"{name} mask has shape {m.shape}, expected {self.ndf.shape}")
         if self.confidence is not None and self.confidence.shape != (h, w):
             fail("confidence.exr", f"shape {self.confidence.shape}, expected {(h, w)}")
+        for name in ("fit_residual", "fit_flags"):
+            m = getattr(self, name)
+            if m is not None and (m.shape != (h, w) or not np.all(np.isfinite(m)) or np.any(m < 0)):
+                fail("quality.exr", f"{name} must be finite, ≥ 0 and of shape {(h, w)}")
 
     # -- the folder ---------------------------------------------------------------------
     def save(self, folder) -> Path:
@@ -176,6 +241,9 @@ class Material:
             write_exr(tmp / fname, {channel: getattr(self, name)})
         if self.confidence is not None:
             write_exr(tmp / "confidence.exr", {"confidence": self.confidence})
+        if self.fit_residual is not None and self.fit_flags is not None:
+            write_exr(tmp / "quality.exr", {"residual": self.fit_residual,
+                                            "flags": np.asarray(self.fit_flags, np.uint32)})
         meta = {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
@@ -219,7 +287,11 @@ class Material:
         conf = None
         if (folder / "confidence.exr").exists():
             conf = read_channel(folder / "confidence.exr", "confidence", (h, w))
+        quality = {}
+        if (folder / "quality.exr").exists():
+            quality = dict(zip(("fit_residual", "fit_flags"),
+                               read_channels(folder / "quality.exr", ("residual", "flags"), (h, w))))
         mat = cls(grid=grid, ndf=channels["D"].reshape(k, *grid.shape), confidence=conf,
-                  provenance=meta.get("provenance", {}), **maps, **masks)
+                  provenance=meta.get("provenance", {}), **maps, **masks, **quality)
         mat.validate(folder)
         return mat

@@ -51,27 +51,25 @@ def test_fit_writes_a_partial_material(capture, tmp_path, capsys):
     assert not (tmp_path / ".mat.work").exists()          # removed after success
 
 
-def test_pooled_eta_is_one_median_robust_to_the_ends_of_the_range(capture, tmp_path, capsys):
-    """--pool-eta: one η for the sample, the median (in log(η − 1)) of a first per-texel
-    search, so texels whose search ran to an end of the range (1.2, 20) do not count; it
-    excludes --eta."""
-    from fitter.pipeline import pooled_eta
-
-    eta = np.array([1.2, 1.2, 1.2, 1.45, 1.5, 1.5, 1.55, 1.6, 20.0, 20.0, 3.0])
-    assert pooled_eta(eta, np.ones(11, bool)) == pytest.approx(1.5)
-    assert pooled_eta(eta, eta < 2) == pytest.approx(1.0 + np.sqrt(0.45 * 0.5))   # even count
-    with pytest.raises(ValueError, match="no texel"):
-        pooled_eta(eta, np.zeros(11, bool))
+def test_fit_pools_eta_over_the_material_by_default(capture, tmp_path, capsys):
+    """One η for the sample (one material), the minimum of the texels' summed misfits,
+    which for an in-model capture is the true η; --per-texel-eta fits each texel's own;
+    --eta fixes it."""
     folder, _ = capture
     out = tmp_path / "mat"
-    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--pool-eta"], capsys)
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis"], capsys)
     assert code == 0, stdout
     mat = Material.load(out)
     pooled = mat.provenance["options"]["pooled_eta"]
-    assert np.all(mat.eta == np.float32(pooled)) and abs(pooled - 1.5) < 0.05
+    assert len(pooled) == 1 and pooled["0"]["texels"] == mat.width * mat.height
+    assert np.all(mat.eta == np.float32(pooled["0"]["eta"])) and abs(pooled["0"]["eta"] - 1.5) < 0.05
     assert np.abs(mat.ks / 0.2 - 1).max() < 0.03
-    code, _, err = _run(["fit", str(folder), "-o", str(out), "--pool-eta", "--eta", "1.5"], capsys)
-    assert code == 2 and "--pool-eta" in err
+    assert not mat.fit_flags.any() and mat.fit_residual.max() < 0.05
+    code, _, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--eta", "1.7"], capsys)
+    assert code == 0 and np.allclose(Material.load(out).eta, 1.7)
+    code, _, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--per-texel-eta"], capsys)
+    per = Material.load(out)
+    assert code == 0 and "pooled_eta" not in per.provenance["options"] and np.abs(per.eta - 1.5).max() < 0.1
 
 
 def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):

@@ -175,8 +175,8 @@ def test_one_camera_of_a_two_camera_capture(tmp_path, capture):
         write_reference_capture(tmp_path, m.for_camera(k), mat)        # each camera's own view
     m.save(tmp_path)
     m = Manifest.load(tmp_path)
-    with pytest.raises(ValueError, match="2 cameras: pass camera="):
-        extract_samples(tmp_path)
+    both = extract_samples(tmp_path)                 # every camera's, one after the other
+    assert both.n_lights == 32 and both.wo.shape == (32, 36, 3)
     with pytest.raises(ValueError, match="camera must be an index in 0..1"):
         extract_samples(tmp_path, camera=2)
     for k in (0, 1):
@@ -189,6 +189,9 @@ def test_one_camera_of_a_two_camera_capture(tmp_path, capture):
         bright = ref.rho > 1e-3
         assert np.median(np.abs(s.rho[bright] / ref.rho[bright] - 1)) < 2e-3
     a, b = extract_samples(tmp_path, camera=0), extract_samples(tmp_path, camera=1)
+    np.testing.assert_array_equal(both.rho, np.concatenate([a.rho, b.rho]))
+    np.testing.assert_array_equal(both.wo[16:], np.broadcast_to(b.wo, b.wi.shape))
+    np.testing.assert_array_equal(both.subset(slice(2, 5)).wo, both.wo[:, 2:5])
     assert np.degrees(np.arccos(np.clip(np.sum(a.wo * b.wo, -1), -1, 1))).min() > 20
     # A one-camera capture takes camera=None or camera=0 alike.
     one = capture[0]

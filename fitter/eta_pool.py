@@ -1,0 +1,119 @@
+"""One η for the texels of one material: pooled least squares (docs/method.md §5.7, and
+§4 on why a single view cannot fix η per texel).
+
+With one camera every light gives a texel one half vector, so a texel's own samples fix
+only the product F̂(i·h; η) D(h): its η is decided by the shape prior, and it scatters to
+the ends of the search range wherever the prior's shape is off. The texels of one
+material share η, and their misfits together have a minimum that the data decide. So the
+fit first records every texel's misfit of the prior on a common grid of η
+(:func:`fitter.eta_search.eta_candidates`, log-spaced in η − 1), then each cluster of texels
+(one material; :func:`material_clusters`) takes the η of the largest likelihood: with a
+noise level of its own for every texel (the prior fits some texels far worse than others,
+a satin's half-hidden second lobe, say), the profile likelihood of η is, up to constants,
+−Σ_texels log misfit(η) (each texel's misfit is a mean square), so every texel counts by
+the shape of its curve and not by its size. The minimum of Σ log misfit is refined by a
+parabola through it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from microfacet.ops import LUMINANCE
+
+from .eta_search import eta_candidates
+
+
+def material_clusters(features, n_clusters: int = 1, seed: int = 0) -> np.ndarray:
+    """Labels (N,) grouping texels into ``n_clusters`` materials by k-means on
+    standardised ``features`` (N, F), e.g. log albedo and log k_s; one cluster: all zero."""
+    features = np.asarray(features, np.float64)
+    n = len(features)
+    if n_clusters <= 1 or n <= n_clusters:
+        return np.zeros(n, np.int64) if n_clusters <= 1 else np.arange(n)
+    from sklearn.cluster import KMeans
+
+    f = np.nan_to_num(features)
+    f = (f - f.mean(0)) / np.maximum(f.std(0), 1e-12)
+    return KMeans(n_clusters, n_init=4, random_state=seed).fit_predict(f).astype(np.int64)
+
+
+def _parabola_minimum(t, total):
+    """The minimum of ``total`` over the ascending grid ``t``, refined by a parabola
+    through the smallest value and its neighbours (held inside the grid)."""
+    k = int(np.argmin(total))
+    if k == 0 or k == len(t) - 1:
+        return float(t[k])
+    r0, r1, r2 = total[k - 1], total[k], total[k + 1]
+    denom = r0 - 2.0 * r1 + r2
+    frac = 0.5 * (r0 - r2) / denom if denom > 0 else 0.0
+    return float(t[k] + np.clip(frac, -1.0, 1.0) * (t[k + 1] - t[k]))
+
+
+def _log_misfit(misfit):
+    """log of mean-square misfits, floored so an exact fit (misfit 0) stays finite."""
+    return np.log(np.maximum(misfit, 1e-12))
+
+
+def pooled_eta(eta_grid, misfit, labels, usable=None) -> tuple[np.ndarray, dict]:
+    """η per texel: for each cluster of ``labels``, the η of the smallest Σ log misfit over
+    its texels (the profile likelihood of the module docstring).
+
+    Parameters
+    ----------
+    eta_grid : ndarray, (K,)
+        The common η candidates, ascending, log-spaced in η − 1.
+    misfit : ndarray, (N, K)
+        Each texel's misfit of the prior at each candidate.
+    labels : ndarray of int, (N,)
+        The cluster (material) of each texel.
+    usable : ndarray of bool, (N,), optional
+        Texels whose misfit counts (fitted, finite); the others get their cluster's η.
+
+    Returns
+    -------
+    eta : ndarray, (N,)
+        The cluster's η for every texel.
+    per_cluster : dict
+        Per cluster label: its η, its texel count and whether the minimum lies at an end
+        of the grid (then the data do not fix η and the end is a bound, not an estimate).
+    """
+    t = np.log(np.asarray(eta_grid, np.float64) - 1.0)
+    misfit = np.asarray(misfit, np.float64)
+    labels = np.asarray(labels)
+    use = np.isfinite(misfit).all(1) if usable is None else np.asarray(usable, bool) & np.isfinite(misfit).all(1)
+    eta = np.empty(len(labels))
+    per_cluster = {}
+    for c in np.unique(labels):
+        members = labels == c
+        pick = members & use
+        if not pick.any():                      # nothing to pool: the middle of the range
+            tc = float(np.median(t))
+        else:
+            total = _log_misfit(misfit[pick]).sum(0)
+            tc = _parabola_minimum(t, total)
+        eta[members] = 1.0 + np.exp(tc)
+        k = int(np.argmin(_log_misfit(misfit[pick]).sum(0))) if pick.any() else -1
+        per_cluster[int(c)] = {"eta": float(1.0 + np.exp(tc)), "texels": int(members.sum()),
+                               "at_bound": k in (0, len(t) - 1)}
+    return eta, per_cluster
+
+
+def material_features(albedo, ks) -> np.ndarray:
+    """What tells one material of a sample from another whatever the texels' orientation:
+    the log diffuse albedo (RGB) and the log luminance of k_s, (N, 4)."""
+    lum = np.asarray(ks, np.float64) @ LUMINANCE
+    return np.log(np.maximum(np.column_stack([albedo, lum]), 1e-4))
+
+
+def pool_over_materials(res: dict, n_clusters: int = 1, seed: int = 0) -> tuple[np.ndarray, dict]:
+    """η per texel from a first pass ``res`` (a stage result with ``eta_misfit`` (N, K),
+    ``albedo``, ``ks``, ``ok``): the texels clustered into ``n_clusters`` materials
+    (:func:`material_clusters` on :func:`material_features`), each cluster's η by
+    :func:`pooled_eta`. Returns the η map and, per cluster, its η, texel count and
+    whether its minimum sits at an end of the range."""
+    ok = np.asarray(res["ok"], bool)
+    if not ok.any():
+        raise ValueError("no texel could be fitted, so there is no η to pool")
+    misfit = np.asarray(res["eta_misfit"], np.float64)
+    labels = material_clusters(material_features(res["albedo"], res["ks"]), n_clusters, seed)
+    return pooled_eta(eta_candidates(misfit.shape[1]), misfit, labels, ok)
