@@ -4,6 +4,7 @@ the fit and the baselines; prints the PSNR table (held-out lights and novel view
 method) and the wall time, and writes each report under OUT/<name>/.
 
     .venv/bin/python benchmarks/bench_roundtrip.py [--out out/bench_roundtrip] [--texels 32 32]
+        [--second-camera ELEV_DEG[,AZIMUTH_DEG]]
 """
 from __future__ import annotations
 
@@ -18,9 +19,16 @@ sys.path.insert(0, str(ROOT))
 
 from fitter.heap import keep_freed_memory  # noqa: E402
 from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_TEXELS, FIT, RGL_DIR,  # noqa: E402
-                                       RoundTripConfig)
+                                       RoundTripConfig, cameras_adding, parse_second_camera)
 from material_roundtrip.report import format_table, noise_floor_line  # noqa: E402
 from material_roundtrip.run import run_roundtrip  # noqa: E402
+
+
+def _second_camera(text: str) -> dict:
+    try:
+        return parse_second_camera(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def main(argv=None) -> int:
@@ -31,8 +39,11 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--spp", type=int, default=RoundTripConfig.spp)
     ap.add_argument("--reference-spp", type=int, default=RoundTripConfig.reference_spp)
-    ap.add_argument("--pool-eta", action="store_true", help="fit one η per sample (fit --pool-eta)")
+    ap.add_argument("--per-texel-eta", action="store_true", help="each texel's own η (fit --per-texel-eta)")
     ap.add_argument("--only", nargs="*", default=None, help="names to run (default, or RGL file stems)")
+    ap.add_argument("--second-camera", type=_second_camera, default=None, metavar="ELEV_DEG[,AZIMUTH_DEG]",
+                    help="add a second camera to the rig's: a copy of the primary one at this elevation "
+                         "(and azimuth), same distance and size")
     args = ap.parse_args(argv)
     keep_freed_memory()           # as fit-material does (fitter.heap)
 
@@ -44,20 +55,28 @@ def main(argv=None) -> int:
     if args.only:
         cases = [c for c in cases if c[0] in args.only]
 
+    cameras = None if args.second_camera is None else cameras_adding(args.second_camera)
     rows, results = {}, {}
     for name, gt in cases:
         cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=tuple(args.texels),
                               resolution=args.resolution, spp=args.spp,
-                              reference_spp=args.reference_spp, pool_eta=args.pool_eta, progress=False)
+                              reference_spp=args.reference_spp, pool_eta=not args.per_texel_eta, progress=False,
+                              cameras=cameras)
         t0 = time.perf_counter()
         s = run_roundtrip(gt, Path(args.out) / name, cfg)
         wall = time.perf_counter() - t0
         results[name] = {"psnr_table": s["psnr_table"], "wall_s": wall,
+                         "held_out_per_camera": {c: {n: v["psnr"] for n, v in mm.items()}
+                                                 for c, mm in s.get("held_out_lights_per_camera", {}).items()},
                          "views_noise_floor": {k: v["psnr"] for k, v in s.get("views_noise_floor", {}).items()},
                          "ndf_errors": s.get("ndf_errors"), "timings_s": s["timings_s"]}
         print(f"\n== {name} ({gt}), {wall:.0f} s")
         print(format_table(s["psnr_table"]))
         print(noise_floor_line(s))
+        if "held_out_lights_per_camera" in s:
+            print("held-out lights per camera (dB):")
+            print(format_table({f"{c}: {n}": {"held-out lights": v["psnr"]}
+                                for c, mm in s["held_out_lights_per_camera"].items() for n, v in mm.items()}))
         t = s["psnr_table"]
         beats = {k: all(t[FIT][k] > t[m][k] for m in t if m != FIT) for k in t[FIT]}
         print("tabulated beats every baseline: " + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in beats.items()))

@@ -13,11 +13,21 @@ from pathlib import Path
 
 import click
 
-from material_roundtrip.config import DEFAULT_GT, DEMO_RIG, DEMO_TEXELS, RoundTripConfig
+from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_TEXELS, RoundTripConfig, cameras_adding,
+                                       parse_second_camera)
 from material_roundtrip.report import format_table, noise_floor_line
 from material_roundtrip.run import run_roundtrip
 
 from .options import lobes_option
+
+
+def _second_camera(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        return parse_second_camera(value)
+    except ValueError as e:
+        raise click.BadParameter(str(e), ctx, param) from None
 
 
 def _common(f):
@@ -32,10 +42,14 @@ def _common(f):
                                              "or in closed form (exact, numpy)"),
         click.option("--noise", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
                      help="relative sensor noise of the simulated capture"),
+        click.option("--second-camera", default=None, metavar="ELEV_DEG[,AZIMUTH_DEG]", callback=_second_camera,
+                     help="add a second camera to the geometry's: a copy of the primary camera (same "
+                          "distance, size and field of view) at this elevation and, when given, azimuth "
+                          "(degrees; the sample must fit its image: up to 65° on the default rig); the fit "
+                          "uses both, held-out lights are compared per camera"),
         lobes_option,
-        click.option("--pool-eta/--per-texel-eta", default=None,
-                     help="one η for the whole sample (fit --pool-eta; for samples of one material) or "
-                          "one per texel  [default: per texel; the demo pools]"),
+        click.option("--pool-eta/--per-texel-eta", default=True, show_default=True,
+                     help="one η per material (fit --pool-eta) or each texel's own (fit --per-texel-eta)"),
         click.option("--dictionary", type=click.IntRange(min=1), default=None, metavar="K",
                      help="fit --dictionary K: evaluate the fit written as K canonical NDFs"),
         click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
@@ -54,10 +68,11 @@ def _common(f):
     return f
 
 
-def _config(geometry, rig, capture, noise, lobes, pool_eta, dictionary, heldout_every, resolution, spp,
-            reference_spp, no_render, quiet, **extra) -> RoundTripConfig:
+def _config(geometry, rig, capture, noise, second_camera, lobes, pool_eta, dictionary, heldout_every,
+            resolution, spp, reference_spp, no_render, quiet, **extra) -> RoundTripConfig:
     """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
-    return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, lobes=lobes,
+    cameras = None if second_camera is None else cameras_adding(second_camera, geometry, rig)
+    return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, cameras=cameras, lobes=lobes,
                            pool_eta=bool(pool_eta), dictionary=dictionary,
                            heldout_every=heldout_every, resolution=resolution, spp=spp,
                            reference_spp=reference_spp,
@@ -101,8 +116,6 @@ def roundtrip(gt, out, texels, **opts):
 def demo(out, **opts):
     """The round trip on the embedded default ground truth (a procedural anisotropic
     satin, scenes/default_gt.json), sized for a few minutes on 2 cores. The satin is one
-    material at every orientation, so its fit pools η unless --per-texel-eta is given."""
-    if opts["pool_eta"] is None:
-        opts["pool_eta"] = True
+    material at every orientation: like every fit it pools η unless --per-texel-eta is given."""
     _run(str(DEFAULT_GT), out, _config(**opts, texels=DEMO_TEXELS,
                                        rig_overrides=DEMO_RIG if opts["rig"] is None else {}))

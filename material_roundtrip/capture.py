@@ -18,7 +18,8 @@ from .ground_truth import GroundTruth
 
 def rig_manifest(config: RoundTripConfig, texels=None) -> Manifest:
     """Every light position of the rig's plan (no images yet), from the rig file, seen
-    by every camera of the rig (each image names its camera)."""
+    by every camera of the rig (each image names its camera); ``config.cameras``, when
+    given, replaces the rig's cameras (:func:`with_cameras`)."""
     import copy
 
     from rig.config import RigConfig
@@ -30,6 +31,8 @@ def rig_manifest(config: RoundTripConfig, texels=None) -> Manifest:
         over.setdefault("sample", {})["texels"] = list(texels)
     if over:
         rig = rig.with_overrides(**over)
+    if config.cameras is not None:
+        rig = with_cameras(rig, config.cameras)
     images = [CaptureImage(file=e.file, led=e.led, gantry_mm=e.gantry_mm,
                            light_position=rig.light_position(e.gantry_mm, e.led),
                            intensity=rig.nominal_intensity(), exposure_s=e.exposure_s,
@@ -39,37 +42,112 @@ def rig_manifest(config: RoundTripConfig, texels=None) -> Manifest:
                     provenance={"source": "material_roundtrip.capture.rig_manifest"})
 
 
+def _check_camera_tables(cameras) -> list[dict]:
+    if not isinstance(cameras, (list, tuple)) or not cameras \
+            or not all(isinstance(c, dict) for c in cameras):
+        raise ValueError(f"cameras must be a non-empty list of camera tables (dicts), got {cameras!r}")
+    return [dict(c) for c in cameras]
+
+
+def with_cameras(rig, cameras):
+    """``rig`` with its cameras replaced by ``cameras`` (tables as the rig file's
+    ``cameras`` list): table k updates the rig's camera k (its keys replace those of the
+    table), a table beyond the rig's cameras starts as a copy of the primary camera, and
+    the rig's cameras beyond the list are dropped (:meth:`rig.config.RigConfig.with_overrides`)."""
+    from rig.config import RigConfig
+
+    cameras = _check_camera_tables(cameras)
+    rig = rig.with_overrides(cameras=cameras)
+    if rig.n_cameras > len(cameras):
+        d = rig.to_json()
+        d["cameras"] = d["cameras"][:len(cameras)]
+        rig = RigConfig.from_dict(d, rig.path)
+    return rig
+
+
+#: The keys a camera table of the reference geometry may have (it frames the sample itself).
+REFERENCE_CAMERA_KEYS = ("elevation_deg", "azimuth_deg", "distance_mm", "name")
+
+
+def reference_manifest(texels=None, cameras=None) -> Manifest:
+    """The fitter's reference geometry (:func:`microfacet.reference.test_manifest`: a 1 cm
+    sample under a 20 × 20 grid of lights 4 cm above it, camera 200 mm away at 45°
+    elevation, azimuth −90°). ``cameras``: one table per camera, each giving any of
+    REFERENCE_CAMERA_KEYS (the rest as the default camera; each camera frames the sample
+    with about 4 pixels per texel); with several, every light is seen by every camera
+    (image files ``..._cK.exr``, the cameras in turn at each light, as the rig's plan)."""
+    from microfacet.reference import test_manifest
+
+    texels = tuple(texels or (8, 8))
+    if cameras is None:
+        return test_manifest(texels=texels, lights=(20, 20))
+    parts = []
+    for k, c in enumerate(_check_camera_tables(cameras)):
+        bad = sorted(set(c) - set(REFERENCE_CAMERA_KEYS))
+        if bad:
+            raise ValueError(f"cameras[{k}]: the reference geometry's cameras take only "
+                             f"{', '.join(REFERENCE_CAMERA_KEYS)} (got {', '.join(bad)}); "
+                             "use geometry='rig' for full camera tables")
+        m = test_manifest(texels=texels, lights=(20, 20),
+                          camera_theta_deg=90.0 - float(c.get("elevation_deg", 45.0)),
+                          camera_phi_deg=float(c.get("azimuth_deg", -90.0)),
+                          camera_distance_m=1e-3 * float(c.get("distance_mm", 200.0)))
+        m.camera.name = str(c.get("name", ""))
+        parts.append(m)
+    if len(parts) == 1:
+        return parts[0]
+    images = [CaptureImage(im.file.replace(".exr", f"_c{k}.exr"), im.led, im.gantry_mm,
+                           im.light_position, im.intensity, im.exposure_s, k)
+              for q in range(len(parts[0].images)) for k, im in enumerate(p.images[q] for p in parts)]
+    return Manifest(cameras=[p.camera for p in parts], sample=parts[0].sample, images=images,
+                    rig=dict(parts[0].rig, cameras=len(parts)), provenance=dict(parts[0].provenance))
+
+
 def capture_manifest(config: RoundTripConfig, texels=None) -> Manifest:
     """The capture geometry: the rig's (``geometry="rig"``, :func:`rig_manifest`) or the
-    fitter's reference geometry (``"reference"``: :func:`microfacet.reference.test_manifest`,
-    a 1 cm sample under a 20 × 20 grid of lights 4 cm above it, camera at 45°)."""
+    fitter's reference geometry (``"reference"``: :func:`reference_manifest`, a 1 cm
+    sample under a 20 × 20 grid of lights 4 cm above it, camera at 45°); either with
+    ``config.cameras`` instead of its own cameras when given."""
     if config.geometry == "rig":
         return rig_manifest(config, texels)
     if config.geometry == "reference":
-        from microfacet.reference import test_manifest
-        return test_manifest(texels=tuple(texels or (8, 8)), lights=(20, 20))
+        return reference_manifest(texels, config.cameras)
     raise ValueError(f"unknown capture geometry {config.geometry!r} (rig or reference)")
 
 
+def light_positions(manifest: Manifest) -> np.ndarray:
+    """Per image, the index of its light position (numbered in order of first
+    appearance): the images of one light by every camera (and every exposure) share it."""
+    seen: dict = {}
+    return np.array([seen.setdefault(tuple(im.light_position.tolist()), len(seen))
+                     for im in manifest.images], dtype=np.int64)
+
+
 def split_lights(manifest: Manifest, every: int) -> tuple[Manifest, Manifest]:
-    """(fit, held-out): every ``every``-th image (offset to the middle) is held out."""
+    """(fit, held-out): every ``every``-th light position (offset to the middle; in order
+    of first appearance, :func:`light_positions`) is held out, for every camera: all the
+    images of a held-out light, whichever camera took them, are held out. With one
+    camera and one exposure per light this is every ``every``-th image. Both keep every
+    camera of ``manifest``."""
     if every < 2:
         raise ValueError(f"heldout_every must be at least 2, got {every}")
     off = every // 2
-    held = [im for k, im in enumerate(manifest.images) if k % every == off]
-    fit = [im for k, im in enumerate(manifest.images) if k % every != off]
+    held_out = light_positions(manifest) % every == off
+    held = [im for im, h in zip(manifest.images, held_out) if h]
+    fit = [im for im, h in zip(manifest.images, held_out) if not h]
 
     def sub(ims):
-        return Manifest(manifest.camera, manifest.sample, list(ims), dict(manifest.calibration),
-                        dict(manifest.rig), dict(manifest.provenance))
+        return Manifest(cameras=list(manifest.cameras), sample=manifest.sample, images=list(ims),
+                        calibration=dict(manifest.calibration), rig=dict(manifest.rig),
+                        provenance=dict(manifest.provenance))
     return sub(fit), sub(held)
 
 
 def closed_form_capture(folder, manifest: Manifest, gt: GroundTruth, noise: float = 0.0,
                         seed: int = 0, chunk_pixels: int = 1 << 21) -> Path:
     """Write an ideal capture of ``gt`` (no rendering: the exact model of docs/method.md §5.1,
-    :func:`microfacet.reference.write_reference_capture`); Mitsuba BSDFs are evaluated
-    with Mitsuba at the same pixel-centre rays."""
+    :func:`microfacet.reference.write_reference_capture`, each image from its own
+    camera); Mitsuba BSDFs are evaluated with Mitsuba at the same pixel-centre rays."""
     from microfacet.reference import write_reference_capture
 
     if gt.material is not None:
@@ -81,7 +159,8 @@ def closed_form_capture(folder, manifest: Manifest, gt: GroundTruth, noise: floa
 
 
 def mitsuba_capture(folder, manifest: Manifest, gt: GroundTruth, config: RoundTripConfig) -> Path:
-    """Simulate the capture with Mitsuba through the rig's simulated camera."""
+    """Simulate the capture with Mitsuba through the rig's simulated cameras (each image
+    through its own camera)."""
     import mitsuba_plugin  # noqa: F401  (the variant and tabulated_microfacet)
     try:
         from rig.simulate import simulate_capture
@@ -92,8 +171,8 @@ def mitsuba_capture(folder, manifest: Manifest, gt: GroundTruth, config: RoundTr
 
 
 def capture_key(gt: GroundTruth, manifest: Manifest, config: RoundTripConfig) -> str:
-    """Fingerprint of what a capture depends on: the ground truth, the lights, the
-    camera and the simulation settings."""
+    """Fingerprint of what a capture depends on: the ground truth, the lights, every
+    camera and the simulation settings (a one-camera key is that of older builds)."""
     import hashlib
 
     h = hashlib.sha256()
@@ -103,7 +182,8 @@ def capture_key(gt: GroundTruth, manifest: Manifest, config: RoundTripConfig) ->
             h.update(np.ascontiguousarray(a).tobytes())
     else:
         h.update(repr(gt.mitsuba if isinstance(gt.mitsuba, dict) else gt.source).encode())
-    h.update(json.dumps([manifest.camera.to_json(), [im.to_json() for im in manifest.images],
+    cams = manifest.camera.to_json() if manifest.n_cameras == 1 else [c.to_json() for c in manifest.cameras]
+    h.update(json.dumps([cams, [im.to_json() for im in manifest.images],
                          list(manifest.sample.texels), list(manifest.sample.size),
                          config.capture, config.noise, config.seed], sort_keys=True).encode())
     return h.hexdigest()[:16]

@@ -17,13 +17,16 @@ from .metrics import ndf_relative_l2, stack_metrics
 
 def texel_radiance(manifest: Manifest, brdf_fn, chunk_evals: int = 1 << 20) -> np.ndarray:
     """Radiance (Q, H, W, 3) float32 of every texel centre under each light of
-    ``manifest`` (closed form: f L cos θ_i / r², docs/method.md §5.1), evaluated about
-    ``chunk_evals`` BRDF values at a time; ``brdf_fn(rows, cols, wi, wo)``."""
+    ``manifest`` towards that image's own camera (closed form: f L cos θ_i / r²,
+    docs/method.md §5.1), in manifest order, evaluated about ``chunk_evals`` BRDF values
+    at a time (:func:`microfacet.reference.radiance_chunks`); ``brdf_fn(rows, cols, wi, wo)``."""
     w, h = manifest.sample.texels
     rows, cols = np.divmod(np.arange(w * h), w)
     x = manifest.sample.texel_positions()[rows, cols]
-    out = np.concatenate([rad.astype(np.float32) for _, rad in
-                          radiance_chunks(manifest, x, rows, cols, brdf_fn, chunk_evals)])
+    index = {id(im): q for q, im in enumerate(manifest.images)}
+    out = np.empty((len(manifest.images), w * h, 3), np.float32)
+    for ims, rad in radiance_chunks(manifest, x, rows, cols, brdf_fn, chunk_evals):
+        out[[index[id(im)] for im in ims]] = rad
     return out.reshape(-1, h, w, 3)
 
 
@@ -49,19 +52,40 @@ def methods_brdf(gt: GroundTruth, fit: Material, baselines: dict) -> dict:
 
 
 def compare_lights(manifest: Manifest, fns: dict) -> tuple[dict, dict]:
-    """Texel-space images of every method under the lights of ``manifest`` and their
-    metrics against the ground truth."""
+    """Texel-space images of every method under the lights of ``manifest`` (each image
+    seen from its own camera) and their metrics against the ground truth, over all images."""
     imgs = {n: texel_radiance(manifest, f) for n, f in fns.items()}
     ref = imgs[GT]
     return imgs, {n: stack_metrics(ref, im) for n, im in imgs.items() if n != GT}
 
 
+def camera_label(manifest: Manifest, camera: int) -> str:
+    """A camera's name in tables: its own name, else "camera k"."""
+    return manifest.cameras[camera].name or f"camera {camera}"
+
+
+def per_camera_metrics(manifest: Manifest, imgs: dict) -> dict:
+    """{camera label: {method: metrics}} of the images :func:`compare_lights` returned,
+    each camera's images on their own (cameras without images are left out)."""
+    cams = np.array([im.camera for im in manifest.images], dtype=np.int64)
+    ref = imgs[GT]
+    out = {}
+    for k in range(manifest.n_cameras):
+        sel = np.flatnonzero(cams == k)
+        if len(sel):
+            out[camera_label(manifest, k)] = {n: stack_metrics(ref[sel], im[sel])
+                                              for n, im in imgs.items() if n != GT}
+    return out
+
+
 def subsample(manifest: Manifest, count: int, seed: int) -> Manifest:
-    """``count`` of the images of ``manifest``, drawn at random (all when fewer)."""
+    """``count`` of the images of ``manifest``, drawn at random (all when fewer); every
+    camera is kept."""
     if len(manifest.images) <= count:
         return manifest
     idx = np.sort(np.random.default_rng(seed).choice(len(manifest.images), count, replace=False))
-    return Manifest(manifest.camera, manifest.sample, [manifest.images[i] for i in idx])
+    return Manifest(cameras=list(manifest.cameras), sample=manifest.sample,
+                    images=[manifest.images[i] for i in idx])
 
 
 def chosen_texels(h: int, w: int, k: int) -> list[tuple[int, int]]:

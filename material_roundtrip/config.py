@@ -28,12 +28,14 @@ class RoundTripConfig:
     geometry: str = "rig"                  # "rig" (the rig file) or "reference" (see capture_manifest)
     rig: str | None = None                 # rig file (default scenes/rig.json)
     rig_overrides: dict = field(default_factory=dict)   # e.g. {"gantry": {"step_mm": 10}}
+    cameras: list | None = None            # camera tables (as the rig file's cameras list,
+                                           # applied after rig_overrides) replacing the rig's
     texels: tuple[int, int] | None = None  # texel grid for BSDF ground truths
-    heldout_every: int = 5                 # every k-th image is held out
+    heldout_every: int = 5                 # every k-th light position is held out (every camera)
     capture: str = "mitsuba"               # the rig's simulated camera, or "closed-form" (numpy)
     noise: float = 0.0                     # relative sensor noise of the capture
     lobes: int | str = "auto"              # GGX lobes of the fitter's shape prior (fit --lobes)
-    pool_eta: bool = False                 # one η for the sample (fit --pool-eta)
+    pool_eta: bool = True                  # one η per material (fit --pool-eta)
     dictionary: int | None = None          # fit --dictionary K: K canonical NDFs, index and rotation
     baselines: tuple[str, ...] = tuple(BASELINES)
     views: tuple = None                    # default: novel_views.VIEWS
@@ -47,3 +49,37 @@ class RoundTripConfig:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+def parse_second_camera(text: str) -> dict:
+    """The camera table of ``--second-camera ELEV_DEG[,AZIMUTH_DEG]``: the primary camera's
+    table (same distance, size and field of view) at that elevation above the sample
+    plane and, when given, that azimuth (degrees from +x, as the rig file's), named after
+    them. ValueError when ``text`` is not one or two numbers."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        if not 1 <= len(parts) <= 2:
+            raise ValueError
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"expected ELEV_DEG or ELEV_DEG,AZIMUTH_DEG (degrees), got {text!r}") from None
+    if not 0.0 < values[0] < 90.0:
+        raise ValueError(f"the elevation must be in (0, 90) degrees, got {values[0]:g}")
+    table = {"elevation_deg": values[0]}
+    name = f"second (elevation {values[0]:g}"
+    if len(values) == 2:
+        table["azimuth_deg"] = values[1]
+        name += f", azimuth {values[1]:g}"
+    return dict(table, name=name + ")")
+
+
+def cameras_adding(table: dict, geometry: str = "rig", rig=None) -> list[dict]:
+    """``RoundTripConfig.cameras`` that add the camera ``table`` to the cameras of the
+    capture geometry (the rig file ``rig``'s, default scenes/rig.json, or the reference
+    geometry's one camera): every existing camera as it is, then a copy of the primary
+    camera updated by ``table``."""
+    n = 1
+    if geometry == "rig":
+        from rig.config import RigConfig
+        n = RigConfig.load(rig).n_cameras
+    return [{} for _ in range(n)] + [dict(table)]

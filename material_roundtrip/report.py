@@ -106,22 +106,49 @@ def format_table(table: dict) -> str:
     return "\n".join(lines)
 
 
+def _flags_html(summary: dict) -> str:
+    """What the fit could not determine: texels per flag (docs/material-folder.md)."""
+    flags = {k: v for k, v in summary.get("fit_flags", {}).items() if v}
+    r = summary.get("fit_residual_percentiles_50_95")
+    res = "" if r is None else (f" The fit's relative residual on each texel's own samples: median {r[0]:.3g}, "
+                                f"95th percentile {r[1]:.3g}.")
+    if not flags:
+        return f"<p>No texel is flagged: every fitted value came out physical.{res}</p>"
+    return (f"<p>Texels flagged by the fit (quality.exr in the material folder):{res}</p>"
+            + html_table({"texels": flags}, list(flags)))
+
+
+def _per_camera_html(summary: dict, cols: list[str]) -> str:
+    """The held-out lights camera by camera (``held_out_lights_per_camera``, several
+    cameras only): one row per camera and method; empty with one camera."""
+    per = summary.get("held_out_lights_per_camera")
+    if not per:
+        return ""
+    rows = {f"{cam}: {n}": v for cam, mm in per.items() for n, v in mm.items()}
+    return ("<p>The held-out lights camera by camera (a held-out light is held out for every "
+            "camera; each camera's images seen from that camera):</p>"
+            + html_table(rows, cols + ["images"]))
+
+
 def write_report(out: Path, summary: dict, figures: dict) -> None:
     """report.json and index.html in ``out``."""
     write_json(out / "report.json", summary)
     table = summary["psnr_table"]
     cols = list(dict.fromkeys(c for r in table.values() for c in r))
     best = {c: max((r.get(c, -np.inf), n) for n, r in table.items())[1] for c in cols}
+    cams = summary.get("cameras")
+    cams = (f" (images of {len(cams)} cameras, {', '.join(map(str, cams))}: a held-out light is held out "
+            f"for every camera)" if cams else "")
     intro = (f"<p>Ground truth: <code>{summary['ground_truth']}</code> ({summary['ground_truth_name']}); "
              f"{summary['texels'][0]}×{summary['texels'][1]} texels; {summary['lights']['fit']} lights fitted, "
-             f"{summary['lights']['held_out']} held out. PSNR in dB (peak = the ground truth's maximum); "
+             f"{summary['lights']['held_out']} held out{cams}. PSNR in dB (peak = the ground truth's maximum); "
              f"best per column: {', '.join(f'{c}: {b}' for c, b in best.items())}.</p>")
     sections = [("Summary: PSNR (dB) against the ground truth", intro + html_table(table, cols)
                  , figures.get("psnr", []))]
     held = summary["held_out_lights"]
     cols = ["psnr", "psnr_min", "psnr_pooled", "rel_rmse", "ssim"]
     sections.append(("Held-out lights (texel space)",
-                     html_table(held, cols)
+                     html_table(held, cols) + _per_camera_html(summary, cols)
                      + "<p>For reference, the same metrics on an equal number of the lights the fits "
                        "used:</p>" + html_table(summary["fit_lights"], cols),
                      figures["lights"]))
@@ -147,7 +174,8 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
     sections.append(("Parameter maps", f"<p>Mean coverage of the fit {summary['coverage_mean']:.3f}; fitted η "
                      f"(5th/50th/95th percentile) {', '.join(f'{v:.3g}' for v in eta['percentiles_5_50_95'])}, "
                      f"{eta['fraction_below_1.1']:.0%} of the texels below 1.1 (where the normalised Fresnel "
-                     f"term rises steeply towards grazing angles).{dic}</p>", figures["maps"]))
+                     f"term rises steeply towards grazing angles).{dic}</p>" + _flags_html(summary),
+                     figures["maps"]))
     tim = html_table({"seconds": summary["timings_s"]}, list(summary["timings_s"]))
     sections.append(("Timings", tim, []))
     write_html(out, f"Round trip: {summary['ground_truth_name']}", sections)

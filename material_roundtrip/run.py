@@ -7,7 +7,8 @@ One function per stage, each writing into the output folder so it can be inspect
 (and re-rendered):
 
 1. :func:`load_stage`: the ground truth (:mod:`.ground_truth`) and the rig's lights,
-   split into the fit's lights and held-out ones (every k-th image, never seen by any fit);
+   split into the fit's lights and held-out ones (every k-th light position, for every
+   camera; never seen by any fit);
 2. :func:`capture_stage`: ``capture/``, simulated in closed form or with Mitsuba (:mod:`.capture`);
 3. :func:`fit_stage`: ``fit/`` (the tabulated material) and ``partial/`` (before synthesis);
 4. :func:`baselines_stage`: ``baselines/``, isotropic Ward, anisotropic Ward and anisotropic
@@ -35,8 +36,8 @@ from microfacet.material import Material
 from . import captions
 from . import figures as fig
 from .capture import capture_manifest, simulate_capture, split_lights
-from .compare import (brdf_slices, chosen_texels, compare_lights, methods_brdf, ndf_errors, ndf_rows,
-                      subsample)
+from .compare import (brdf_slices, camera_label, chosen_texels, compare_lights, methods_brdf, ndf_errors,
+                      ndf_rows, per_camera_metrics, subsample)
 from .config import FIT, GT, LABELS, RoundTripConfig
 from .ground_truth import GroundTruth, load_ground_truth
 from .metrics import image_metrics
@@ -134,22 +135,25 @@ def baseline_summary(models: dict) -> dict:
 
 
 def held_out_stage(lights: _Lights, fns: dict, fig_dir: Path, config: RoundTripConfig):
-    """Every method under the held-out lights (and, for reference, as many of the fit's
-    lights), and pictures of three held-out lights. Returns (held-out metrics, fit-light
-    metrics, figures)."""
+    """Every method under the held-out lights, each image seen from its own camera (and,
+    for reference, as many of the fit's lights), and pictures of three held-out lights.
+    Returns (held-out metrics over all held-out images, fit-light metrics, figures,
+    held-out metrics per camera: {camera label: metrics}, None with one camera)."""
     held_imgs, held_metrics = compare_lights(lights.held_out, fns)
+    per_camera = per_camera_metrics(lights.held_out, held_imgs) if lights.held_out.n_cameras > 1 else None
     _, train_metrics = compare_lights(subsample(lights.fit, len(lights.held_out.images), config.seed), fns)
     ref = held_imgs[GT]
     figures = []
     for k in _showcase_lights(ref, 3):
         im = lights.held_out.images[k]
+        view = f", seen from {camera_label(lights.held_out, im.camera)}" if per_camera else ""
         per = {n: image_metrics(ref[k], v[k]) for n, v in held_imgs.items() if n != GT}
         p = fig.comparison_figure(fig_dir / f"heldout_light_{k:03d}.png",
                                   {n: v[k] for n, v in held_imgs.items()}, GT,
                                   f"held-out light {im.file} at {np.round(im.light_position * 1e3, 1).tolist()} mm "
-                                  f"(texel space)", per)
+                                  f"(texel space{view})", per)
         figures.append((p, captions.HELD_OUT_LIGHT.format(file=im.file)))
-    return held_metrics, train_metrics, figures
+    return held_metrics, train_metrics, figures, per_camera
 
 
 def novel_views_stage(out: Path, bsdfs: dict, fig_dir: Path, config: RoundTripConfig):
@@ -188,8 +192,8 @@ def novel_views_stage(out: Path, bsdfs: dict, fig_dir: Path, config: RoundTripCo
 
 def figures_stage(gt: GroundTruth, fit: Material, partial: Material, baselines: _Baselines,
                   fns: dict, manifest: Manifest, fig_dir: Path, config: RoundTripConfig) -> tuple[dict, dict]:
-    """BRDF slices of the centre texel, NDFs of chosen texels and the parameter maps.
-    Returns (the slices' values, figures)."""
+    """BRDF slices of the centre texel (in the plane of the primary camera's azimuth),
+    NDFs of chosen texels and the parameter maps. Returns (the slices' values, figures)."""
     h, w = fit.height, fit.width
     centre = (h // 2, w // 2)
     cam = manifest.camera.position - manifest.sample.texel_positions()[centre]
@@ -210,8 +214,8 @@ def figures_stage(gt: GroundTruth, fit: Material, partial: Material, baselines: 
 
 
 def material_summary(gt: GroundTruth, fit: Material, partial: Material) -> dict:
-    """NDF errors (tabulated ground truths), coverage, the fitted η's spread and the
-    dictionary's size and error."""
+    """NDF errors (tabulated ground truths), coverage, the fitted η's spread, the
+    dictionary's size and error, and what the fit could not determine (its flags)."""
     out = {}
     if gt.material is not None:
         out["ndf_errors"] = ndf_errors(gt.material, fit, partial)
@@ -222,6 +226,9 @@ def material_summary(gt: GroundTruth, fit: Material, partial: Material) -> dict:
     out["partial_coverage_mean"] = float(np.mean(partial.coverage))
     if "dictionary" in fit.provenance:
         out["fit_dictionary"] = fit.provenance["dictionary"]
+    out["fit_flags"] = fit.provenance.get("fit_flags", {})
+    if fit.fit_residual is not None:
+        out["fit_residual_percentiles_50_95"] = np.percentile(fit.fit_residual, [50, 95]).tolist()
     return out
 
 
@@ -255,6 +262,8 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
     w, h = lights.all.sample.texels
     summary.update(ground_truth_name=gt.name, texels=[w, h],
                    lights={"fit": len(lights.fit.images), "held_out": len(lights.held_out.images)})
+    if lights.all.n_cameras > 1:
+        summary["cameras"] = [camera_label(lights.all, k) for k in range(lights.all.n_cameras)]
     with stage("capture"):
         capture = capture_stage(out, gt, lights, config)
     with stage("fit"):
@@ -266,8 +275,10 @@ def run_roundtrip(gt_spec, out_dir, config: RoundTripConfig | None = None) -> di
     fns = methods_brdf(gt, fit, baselines.models)
     figures = {}
     with stage("held-out lights"):
-        summary["held_out_lights"], summary["fit_lights"], figures["lights"] = \
+        summary["held_out_lights"], summary["fit_lights"], figures["lights"], per_camera = \
             held_out_stage(lights, fns, fig_dir, config)
+        if per_camera is not None:
+            summary["held_out_lights_per_camera"] = per_camera
     figures["views"] = []
     if config.render:
         bsdfs = {GT: gt.bsdf_dict(), FIT: {"type": "tabulated_microfacet", "filename": str((out / "fit").resolve())},

@@ -1,7 +1,8 @@
 """Closed-form reference rendering of a capture (docs/method.md §4-5), in numpy.
 
-Every image of a capture is rendered exactly as the model says: the ray through each
-pixel centre (:class:`~microfacet.capture.Camera`, CV convention) meets the sample plane
+Every image of a capture is rendered exactly as the model says, from its own camera
+(``manifest.cameras[image.camera]``, at that camera's size): the ray through each pixel
+centre (:class:`~microfacet.capture.Camera`, CV convention) meets the sample plane
 z = 0 at X; X falls in the nearest texel of the material (uv convention of
 :mod:`microfacet.material`; outside the sample the pixel is 0); the texel's BRDF
 (:class:`~microfacet.brdf.BRDF`) gives the radiance of the point light of the image
@@ -36,10 +37,11 @@ def pixel_rays(camera: Camera) -> np.ndarray:
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
-def plane_hits(manifest: Manifest):
-    """Where each pixel's ray meets the sample: flat pixel indices, world points X (P, 3)
+def plane_hits(manifest: Manifest, camera: int = 0):
+    """Where each pixel's ray of camera ``camera`` (an index into ``manifest.cameras``;
+    default the primary one) meets the sample: flat pixel indices, world points X (P, 3)
     and texel (rows, cols), for the pixels that see the sample."""
-    cam, sample = manifest.camera, manifest.sample
+    cam, sample = manifest.cameras[camera], manifest.sample
     c = cam.position
     d = pixel_rays(cam)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -64,32 +66,53 @@ def material_brdf_fn(material: Material):
     return f
 
 
-def radiance_chunks(manifest: Manifest, x, rows, cols, brdf_fn, chunk_evals: int = 1 << 20):
-    """Radiance (k, P, 3) reflected towards the camera at points ``x`` (P, 3) of the
-    sample plane, which lie in texels (``rows``, ``cols``), under the lights of
-    ``manifest``, ``k`` images at a time so that about ``chunk_evals`` BRDF values are
-    live at once (closed form f L cos θ_i / r², docs/method.md §5.1): yields (images,
-    radiance). ``brdf_fn`` as :func:`material_brdf_fn` returns."""
-    wo = view_directions(manifest.camera.position, x)
+def _camera_groups(manifest: Manifest):
+    """(camera index, its images in manifest order) for every camera that took one."""
+    for k in range(manifest.n_cameras):
+        ims = manifest.images_of(k) if manifest.n_cameras > 1 else manifest.images
+        if ims:
+            yield k, ims
+
+
+def _radiance(images, camera: Camera, x, rows, cols, brdf_fn, chunk_evals):
+    """:func:`radiance_chunks` of ``images``, all taken by ``camera``."""
+    wo = view_directions(camera.position, x)
     step = max(1, chunk_evals // max(len(x), 1))
-    for a in range(0, len(manifest.images), step):
-        ims = manifest.images[a:a + step]
+    for a in range(0, len(images), step):
+        ims = images[a:a + step]
         wi, dist2 = light_directions(np.stack([im.light_position for im in ims]), x)
         yield ims, radiance_from_brdf(brdf_fn(rows, cols, wi, wo), np.stack([im.intensity for im in ims]),
                                       wi, dist2)
 
 
+def radiance_chunks(manifest: Manifest, x, rows, cols, brdf_fn, chunk_evals: int = 1 << 20):
+    """Radiance (k, P, 3) reflected towards each image's camera at points ``x`` (P, 3) of
+    the sample plane, which lie in texels (``rows``, ``cols``), under the lights of
+    ``manifest``, ``k`` images at a time so that about ``chunk_evals`` BRDF values are
+    live at once (closed form f L cos θ_i / r², docs/method.md §5.1): yields (images,
+    radiance). Every chunk holds the images of one camera (view directions from that
+    camera, ``manifest.cameras[image.camera]``); with several cameras the chunks come
+    camera by camera, each camera's images in manifest order. ``brdf_fn`` as
+    :func:`material_brdf_fn` returns."""
+    for k, images in _camera_groups(manifest):
+        yield from _radiance(images, manifest.cameras[k], x, rows, cols, brdf_fn, chunk_evals)
+
+
 def image_chunks(manifest: Manifest, brdf_fn, chunk_pixels: int = 1 << 20):
     """Pixel values (k, Hpx, Wpx, 3) of the images of ``manifest``, ``k`` at a time so that
     about ``chunk_pixels`` BRDF evaluations are live at once: yields (images, values).
-    Pixel value = radiance × exposure_s (capture.py); ``brdf_fn`` as
-    :func:`material_brdf_fn` returns."""
-    cam = manifest.camera
-    pix, x, rows, cols = plane_hits(manifest)
-    for ims, rad in radiance_chunks(manifest, x, rows, cols, brdf_fn, chunk_pixels):
-        out = np.zeros((len(ims), cam.height * cam.width, 3), np.float32)
-        out[:, pix] = rad * np.array([im.exposure_s for im in ims])[:, None, None]
-        yield ims, out.reshape(len(ims), cam.height, cam.width, 3)
+    Each image is rendered from its own camera (``manifest.cameras[image.camera]``), at
+    that camera's size; every chunk holds one camera's images, and with several cameras
+    the chunks come camera by camera (each camera's images in manifest order). Pixel
+    value = radiance × exposure_s (capture.py); ``brdf_fn`` as :func:`material_brdf_fn`
+    returns."""
+    for k, images in _camera_groups(manifest):
+        cam = manifest.cameras[k]
+        pix, x, rows, cols = plane_hits(manifest, k)
+        for ims, rad in _radiance(images, cam, x, rows, cols, brdf_fn, chunk_pixels):
+            out = np.zeros((len(ims), cam.height * cam.width, 3), np.float32)
+            out[:, pix] = rad * np.array([im.exposure_s for im in ims])[:, None, None]
+            yield ims, out.reshape(len(ims), cam.height, cam.width, 3)
 
 
 def _check_texels(manifest: Manifest, material: Material) -> None:
@@ -99,12 +122,21 @@ def _check_texels(manifest: Manifest, material: Material) -> None:
 
 
 def reference_images(manifest: Manifest, material: Material, folder=None,
-                     chunk_pixels: int = 1 << 20) -> np.ndarray:
-    """Pixel values (Q, Hpx, Wpx, 3) of every image of ``manifest`` for ``material``
-    (:func:`image_chunks`). With ``folder``, each image is also written there as an EXR
-    under its manifest name (atomically)."""
+                     chunk_pixels: int = 1 << 20):
+    """Pixel values of every image of ``manifest`` for ``material`` (:func:`image_chunks`),
+    in manifest order, each image from its own camera: an array (Q, Hpx, Wpx, 3) when
+    every image has the same size (always with one camera), else a list of (Hpx, Wpx, 3)
+    arrays (cameras of different sizes). With ``folder``, each image is also written
+    there as an EXR under its manifest name (atomically)."""
     _check_texels(manifest, material)
-    out = np.concatenate([v for _, v in image_chunks(manifest, material_brdf_fn(material), chunk_pixels)])
+    chunks = list(image_chunks(manifest, material_brdf_fn(material), chunk_pixels))
+    if manifest.n_cameras == 1:
+        out = np.concatenate([v for _, v in chunks])
+    else:
+        by_image = {id(im): img for ims, v in chunks for im, img in zip(ims, v)}
+        out = [by_image[id(im)] for im in manifest.images]
+        if len({img.shape for img in out}) <= 1:
+            out = np.stack(out) if out else np.zeros((0, 0, 0, 3), np.float32)
     if folder is not None:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
@@ -123,7 +155,8 @@ def write_reference_capture(folder, manifest: Manifest, material: Material | Non
     other ground truths; ``provenance`` is then recorded instead of the material's.
     ``noise`` is the relative standard deviation of Gaussian sensor noise, applied per
     pixel and channel as value · (1 + noise · N(0, 1)) (a shot-noise-like model);
-    pixels are then clipped at the camera's saturation level, as a sensor would.
+    pixels are then clipped at the saturation level of the image's camera, as a sensor
+    would. Each image is rendered from its own camera (:func:`image_chunks`).
     """
     if material is not None:
         _check_texels(manifest, material)
@@ -132,9 +165,9 @@ def write_reference_capture(folder, manifest: Manifest, material: Material | Non
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    sat = manifest.camera.saturation
     for ims, imgs in image_chunks(manifest, brdf_fn, chunk_pixels):
         for im, img in zip(ims, imgs):
+            sat = manifest.cameras[im.camera].saturation
             if noise > 0:
                 img = img * (1.0 + noise * rng.standard_normal(img.shape, dtype=np.float32))
             if np.isfinite(sat):
