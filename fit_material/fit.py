@@ -64,6 +64,8 @@ def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, eta_clus
     mat = r.material
     click.echo(f"wrote {out}: {mat.width}x{mat.height} texels, mean coverage {mat.coverage.mean():.1%}, "
                f"{mat.provenance['iterations']} iterations, {' + '.join(mat.provenance['stages'])}")
+    for line in mat.provenance["undetermined"]:
+        click.echo(f"note: not determined by the data: {line}", err=True)
     flagged = {k: v for k, v in mat.provenance["fit_flags"].items() if v}
     if flagged:
         click.echo("texels flagged (see quality.exr): " + ", ".join(f"{k} {v}" for k, v in flagged.items()))

@@ -60,6 +60,12 @@ class WorkerDied(RuntimeError):
     stage, what to do and where the finished chunks are kept."""
 
 
+#: What a capture with one camera cannot determine (docs/method.md §4), said in the
+#: provenance and the round trip's report.
+ONE_VIEW = ("one camera: every light gives a texel one half vector, so its samples fix only the "
+            "product of D and the view-dependent factors (Fresnel's rise, shadowing); η and the "
+            "shadowing come from the shape prior, not from the data")
+
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "residual", "eta_misfit", "history")
 
 
@@ -356,6 +362,8 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         "history": [float(x) for x in res["history"]],
         "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
         "fit_flags": flag_counts(_texel_maps(res, w, h)["fit_flags"]),
+        "cameras": manifest.n_cameras,
+        "undetermined": [] if manifest.n_cameras > 1 else [ONE_VIEW],
         "exclusions": summarize_exclusions(exclusions)}
     if dictionary:
         mat = _dictionary_material(grid, res, w, h, dictionary, confidence, provenance, progress)

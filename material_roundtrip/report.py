@@ -112,10 +112,12 @@ def _flags_html(summary: dict) -> str:
     r = summary.get("fit_residual_percentiles_50_95")
     res = "" if r is None else (f" The fit's relative residual on each texel's own samples: median {r[0]:.3g}, "
                                 f"95th percentile {r[1]:.3g}.")
+    limits = "".join(f"<p>Not determined by the data: {html.escape(u)}.</p>"
+                     for u in summary.get("fit_undetermined", []))
     if not flags:
-        return f"<p>No texel is flagged: every fitted value came out physical.{res}</p>"
+        return f"<p>No texel is flagged: every fitted value came out physical.{res}</p>{limits}"
     return (f"<p>Texels flagged by the fit (quality.exr in the material folder):{res}</p>"
-            + html_table({"texels": flags}, list(flags)))
+            + html_table({"texels": flags}, list(flags)) + limits)
 
 
 def _per_camera_html(summary: dict, cols: list[str]) -> str:

@@ -227,6 +227,7 @@ def material_summary(gt: GroundTruth, fit: Material, partial: Material) -> dict:
     if "dictionary" in fit.provenance:
         out["fit_dictionary"] = fit.provenance["dictionary"]
     out["fit_flags"] = fit.provenance.get("fit_flags", {})
+    out["fit_undetermined"] = fit.provenance.get("undetermined", [])
     if fit.fit_residual is not None:
         out["fit_residual_percentiles_50_95"] = np.percentile(fit.fit_residual, [50, 95]).tolist()
     return out
