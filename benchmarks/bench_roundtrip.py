@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--spp", type=int, default=RoundTripConfig.spp)
     ap.add_argument("--reference-spp", type=int, default=RoundTripConfig.reference_spp)
-    ap.add_argument("--per-texel-eta", action="store_true", help="each texel's own η (fit --per-texel-eta)")
+    ap.add_argument("--pool-eta", action="store_true", help="one η per material (fit --pool-eta)")
     ap.add_argument("--only", nargs="*", default=None, help="names to run (default, or RGL file stems)")
     ap.add_argument("--second-camera", type=_second_camera, default=None, metavar="ELEV_DEG[,AZIMUTH_DEG]",
                     help="add a second camera to the rig's: a copy of the primary one at this elevation "
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     for name, gt in cases:
         cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=tuple(args.texels),
                               resolution=args.resolution, spp=args.spp,
-                              reference_spp=args.reference_spp, pool_eta=not args.per_texel_eta, progress=False,
+                              reference_spp=args.reference_spp, pool_eta=args.pool_eta, progress=False,
                               cameras=cameras)
         t0 = time.perf_counter()
         s = run_roundtrip(gt, Path(args.out) / name, cfg)

@@ -28,9 +28,10 @@ from .options import lobes_option
 @lobes_option
 @click.option("--eta", type=click.FloatRange(min=1.0), default=None,
               help="fix η instead of fitting it")
-@click.option("--pool-eta/--per-texel-eta", default=True, show_default=True,
-              help="one η per material, from the texels' summed misfits (the default), or each "
-                   "texel's own best η (which one camera cannot really fix)")
+@click.option("--pool-eta/--per-texel-eta", default=False, show_default=True,
+              help="one η per material (the profile likelihood of its texels' misfits; for samples "
+                   "of one material at any orientation), or each texel's own (the weakest grazing "
+                   "rise its data allow)")
 @click.option("--eta-clusters", type=click.IntRange(min=1), default=1, show_default=True, metavar="K",
               help="materials in the sample for --pool-eta (texels clustered by albedo and k_s)")
 @click.option("--grid", "grid_shape", type=(int, int), default=(32, 96), show_default=True,

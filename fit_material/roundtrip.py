@@ -48,8 +48,9 @@ def _common(f):
                           "(degrees; the sample must fit its image: up to 65° on the default rig); the fit "
                           "uses both, held-out lights are compared per camera"),
         lobes_option,
-        click.option("--pool-eta/--per-texel-eta", default=True, show_default=True,
-                     help="one η per material (fit --pool-eta) or each texel's own (fit --per-texel-eta)"),
+        click.option("--pool-eta/--per-texel-eta", default=None,
+                     help="one η per material (fit --pool-eta) or each texel's own (fit --per-texel-eta)  "
+                          "[default: per texel; the demo pools]"),
         click.option("--dictionary", type=click.IntRange(min=1), default=None, metavar="K",
                      help="fit --dictionary K: evaluate the fit written as K canonical NDFs"),
         click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
@@ -116,6 +117,8 @@ def roundtrip(gt, out, texels, **opts):
 def demo(out, **opts):
     """The round trip on the embedded default ground truth (a procedural anisotropic
     satin, scenes/default_gt.json), sized for a few minutes on 2 cores. The satin is one
-    material at every orientation: like every fit it pools η unless --per-texel-eta is given."""
+    material at every orientation, so its fit pools η unless --per-texel-eta is given."""
+    if opts["pool_eta"] is None:
+        opts["pool_eta"] = True
     _run(str(DEFAULT_GT), out, _config(**opts, texels=DEMO_TEXELS,
                                        rig_overrides=DEMO_RIG if opts["rig"] is None else {}))

@@ -16,9 +16,9 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
 5. Iterate: σ(i_q), σ(o) from the current D, exactly as :class:`microfacet.brdf.BRDF`
    renders (:mod:`fitter.sigma`), re-estimate, until the table changes by less than ``tol``.
 6. k_s = ∫ P(h) (h·n) dω over the completed table; D = P / k_s.
-7. η: the best misfit of the prior over ops.ETA_FIT_RANGE = [1.2, 20]
-   (:mod:`fitter.eta_search`), per texel; the pipeline pools it over the texels of a
-   material (:mod:`fitter.eta_pool`, given here as a fixed ``eta``).
+7. η: the largest η within ETA_TOLERANCE of the best misfit of the prior above the noise
+   floor, searched over ops.ETA_FIT_RANGE = [1.2, 20] (:mod:`fitter.eta_search`); or one
+   η per material, pooled by the pipeline (:mod:`fitter.eta_pool`) and given here as ``eta``.
 
 The iteration runs in rounds: round 0 at η = ETA_START, then ``eta_rounds`` times an η
 search and the iteration at that η. A round starts from a :class:`_Start` and returns a
@@ -43,8 +43,8 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
-from .eta_search import eta_candidates, prior_misfits, search_eta
-from .prior import LobeFit, fit_prior, signal_weight, slope_features
+from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
+from .prior import LobeFit, fit_prior, noise_misfit, signal_weight, slope_features
 from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
@@ -144,6 +144,8 @@ class PartialNDFFit:
     diffuse : {"prior", "percentile"}
         "prior": a_d from the prior's residual (docs/method.md §5.2 made exact);
         "percentile": the paper's low percentile only (biased high by the lobe's tails).
+    eta_tolerance : float
+        The misfit tolerance of the η choice (ETA_TOLERANCE; 0 = best fit).
     eta_misfit : bool
         Also record each texel's misfit on the common η grid, for :mod:`fitter.eta_pool`.
     diffuse_start : {"ggx", "percentile"}
@@ -183,14 +185,16 @@ class PartialNDFFit:
                  raster: int = 32, close: int = 1, init=None, eta=None, min_samples: int = 16,
                  lobes: int | str = 1, sweeps: int = 10, warm_sweeps: int = 6,
                  dim_fraction: float = 0.25, eta_rounds: int = 2, diffuse: str = "prior",
-                 eta_misfit: bool = False, diffuse_start: str = "ggx", progress: bool = False):
+                 eta_tolerance: float = ETA_TOLERANCE, eta_misfit: bool = False,
+                 diffuse_start: str = "ggx", progress: bool = False):
         self.grid, self.max_iter, self.tol = grid, max_iter, tol
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
         self.raster, self.close, self.init, self.eta = raster, close, init, eta
         self.min_samples, self.lobes = min_samples, lobes
         self.sweeps, self.warm_sweeps = sweeps, warm_sweeps
         self.dim_fraction, self.eta_rounds, self.diffuse = dim_fraction, eta_rounds, diffuse
-        self.eta_misfit, self.diffuse_start, self.progress = eta_misfit, diffuse_start, progress
+        self.eta_tolerance, self.eta_misfit = eta_tolerance, eta_misfit
+        self.diffuse_start, self.progress = diffuse_start, progress
 
     def _validate(self):
         if not (isinstance(self.max_iter, (int, np.integer)) and self.max_iter >= 1):
@@ -312,8 +316,9 @@ class PartialNDFFit:
                                                    use_ggx=self.diffuse_start == "ggx")
                 hold, diffuse = hold_broad(r.lobe, single, diffuse, ggx)
                 _, _, p = _specular(c, diffuse, *r.sigma)
+        floor = noise_misfit(r.e, r.prior_s, signal_weight(c.valid, r.e))
         eta = search_eta(lambda e: self._prior(c, e, r.lobe, counts, search=True).residual,
-                         c.cos_d, p, r.start.eta, self.n_eta, coarse=first)
+                         c.cos_d, p, r.start.eta, floor, self.n_eta, self.eta_tolerance, coarse=first)
         return _Start(eta, counts, ggx, hold, diffuse, r.tables, r.lobe, r.tables)
 
     def _round(self, c: _ChunkInputs, start: _Start) -> _Round:

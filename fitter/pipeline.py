@@ -258,7 +258,7 @@ def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=Non
 
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
-                pool_eta: bool = True, eta_clusters: int = 1, synthesis: bool = True, strict: bool = False,
+                pool_eta: bool = False, eta_clusters: int = 1, synthesis: bool = True, strict: bool = False,
                 restart: bool = False, keep_work: bool = False, jobs: int = 1,
                 dictionary: int | None = None, progress: bool = True) -> FitResult:
     """Fit the capture folder ``capture`` and write the material folder ``out``: the
@@ -287,10 +287,12 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
     grid : NDFGrid
         The NDF table layout.
     pool_eta : bool
-        One η per material (the default): a first pass records each texel's misfit over
-        η, and the texels of each material share the η of their summed misfits
-        (:func:`fitter.eta_pool.pool_over_materials`). Otherwise each texel's own best η,
-        which with one camera only the shape prior decides (docs/method.md §4).
+        One η per material: a first pass records each texel's misfit over η, and the
+        texels of each material share the η of the largest profile likelihood
+        (:func:`fitter.eta_pool.pool_over_materials`). Otherwise (the default) each
+        texel's own η by the conservative rule of :mod:`fitter.eta_search`: with one camera
+        η is not determined by the data (docs/method.md §4), and that rule takes the
+        weakest grazing rise they allow.
     eta_clusters : int
         Materials in the sample, for ``pool_eta`` (texels clustered by albedo and k_s).
     synthesis : bool

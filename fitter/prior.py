@@ -162,6 +162,16 @@ def lobe_misfit(e, e_fit, weight):
     return np.sum(w * r * r, 0) / np.maximum(np.sum(w, 0), 1e-300)
 
 
+def noise_misfit(e, e_fit, weight):
+    """The part of :func:`lobe_misfit` that sample noise explains, per texel: half the
+    weighted mean square difference of the relative residuals of consecutive samples.
+    Consecutive samples are neighbouring LEDs of one gantry step, close in h, so a smooth
+    misfit of the prior cancels in their difference and noise does not."""
+    w, r = _relative_residuals(e, e_fit, weight)
+    wp = np.sqrt(w[1:] * w[:-1])
+    return 0.5 * np.sum(wp * (r[1:] - r[:-1]) ** 2, 0) / np.maximum(np.sum(wp, 0), 1e-300)
+
+
 # -- sums of lobes -------------------------------------------------------------------------
 def _local_weight(e, feats_q, weight, radius):
     """``weight`` times a Gaussian window (in slope space) around each texel's brightest

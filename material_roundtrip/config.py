@@ -35,7 +35,7 @@ class RoundTripConfig:
     capture: str = "mitsuba"               # the rig's simulated camera, or "closed-form" (numpy)
     noise: float = 0.0                     # relative sensor noise of the capture
     lobes: int | str = "auto"              # GGX lobes of the fitter's shape prior (fit --lobes)
-    pool_eta: bool = True                  # one η per material (fit --pool-eta)
+    pool_eta: bool = False                 # one η per material (fit --pool-eta)
     dictionary: int | None = None          # fit --dictionary K: K canonical NDFs, index and rotation
     baselines: tuple[str, ...] = tuple(BASELINES)
     views: tuple = None                    # default: novel_views.VIEWS

@@ -51,13 +51,13 @@ def test_fit_writes_a_partial_material(capture, tmp_path, capsys):
     assert not (tmp_path / ".mat.work").exists()          # removed after success
 
 
-def test_fit_pools_eta_over_the_material_by_default(capture, tmp_path, capsys):
-    """One η for the sample (one material), the minimum of the texels' summed misfits,
-    which for an in-model capture is the true η; --per-texel-eta fits each texel's own;
-    --eta fixes it."""
+def test_pool_eta_gives_the_material_one_eta(capture, tmp_path, capsys):
+    """--pool-eta: one η for the sample (one material), the η of the texels' misfits
+    together, which for an in-model capture is the true η; the default is each texel's
+    own (the conservative rule); --eta fixes it and needs no search."""
     folder, _ = capture
     out = tmp_path / "mat"
-    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis"], capsys)
+    code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--pool-eta"], capsys)
     assert code == 0, stdout
     mat = Material.load(out)
     pooled = mat.provenance["options"]["pooled_eta"]
@@ -65,9 +65,9 @@ def test_fit_pools_eta_over_the_material_by_default(capture, tmp_path, capsys):
     assert np.all(mat.eta == np.float32(pooled["0"]["eta"])) and abs(pooled["0"]["eta"] - 1.5) < 0.05
     assert np.abs(mat.ks / 0.2 - 1).max() < 0.03
     assert not mat.fit_flags.any() and mat.fit_residual.max() < 0.05
-    code, _, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--eta", "1.7"], capsys)
+    code, _, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--pool-eta", "--eta", "1.7"], capsys)
     assert code == 0 and np.allclose(Material.load(out).eta, 1.7)
-    code, _, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--per-texel-eta"], capsys)
+    code, _, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis"], capsys)
     per = Material.load(out)
     assert code == 0 and "pooled_eta" not in per.provenance["options"] and np.abs(per.eta - 1.5).max() < 0.1
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from fitter.diffuse import masked_quantile
-from fitter.eta_search import best_t
+from fitter.eta_search import conservative_eta
+from fitter.prior import noise_misfit
 from fitter.partial import PartialNDFFit, refit
 from fitter.samples import extract_samples, reference_samples
 from fitter.splat import Splat, disk_stencil, fill_on_disk, push_pull
@@ -159,16 +160,32 @@ def test_auto_lobes_choose_what_the_data_support(tmp_path):
         PartialNDFFit(lobes="two").fit(s)
 
 
-def test_best_eta_is_the_refined_minimum_of_the_misfit():
-    """The parabola through the smallest misfit and its neighbours; at an end of the grid,
-    the end (the data do not fix η there)."""
+def test_conservative_eta_rule():
+    """The largest η within the tolerance of the best misfit, measured above the noise
+    floor; with no tolerance, the parabola through the minimum."""
     t = np.linspace(-1.0, 1.0, 21)[:, None].repeat(3, 1)
-    res = np.stack([0.01 + 0.5 * (t[:, 0] - 0.23) ** 2,              # a minimum between nodes
-                    0.01 + 0.001 * np.abs(t[:, 1]),                  # a kink on a node
-                    0.01 - 0.05 * t[:, 2]], 1)                       # falling to the end
-    best = best_t(t, res)
-    np.testing.assert_allclose(best[:2], [0.23, 0.0], atol=1e-9)
-    assert best[2] == 1.0
+    res = np.stack([0.01 + 0.05 * np.abs(t[:, 0] - 0.2),             # a sharp minimum at 0.2
+                    0.01 + 0.001 * np.abs(t[:, 1]),                  # flat: all within 10 %
+                    0.01 + 0.05 * np.abs(t[:, 2] - 0.2)], 1)
+    best = conservative_eta(t, res, 0.0)
+    np.testing.assert_allclose(best, [0.2, 0.0, 0.2], atol=1e-9)
+    tol = conservative_eta(t, res, 0.1, floor=np.array([0.0, 0.0, 0.01]))
+    assert abs(tol[0] - 0.22) < 1e-9                         # where the misfit reaches 0.011
+    assert tol[1] == 1.0                                     # the whole range fits
+    assert abs(tol[2] - 0.2) < 1e-9                          # all of the misfit is noise
+
+
+def test_noise_misfit_measures_sample_noise():
+    """Half the mean square difference of consecutive relative residuals: σ² for
+    independent relative noise σ, whatever the smooth misfit of the prior."""
+    rng = np.random.default_rng(3)
+    q = np.linspace(0, 1, 4000)[:, None]
+    e_fit = np.exp(-((q - 0.5) ** 2) / 0.1) * np.ones((1, 2))
+    smooth = 1.0 + 0.2 * np.sin(6 * q)                                  # prior misfit
+    e = e_fit * smooth * (1.0 + np.array([0.0, 0.05]) * rng.standard_normal((4000, 2)))
+    nu = noise_misfit(e, e_fit, np.ones_like(e))
+    assert nu[0] < 1e-5
+    assert abs(nu[1] / 0.05 ** 2 - 1) < 0.15
 
 
 # -- 2. convergence and independence of the starting guess ----------------------------------
