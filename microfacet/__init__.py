@@ -8,6 +8,11 @@
 - :mod:`microfacet.material`: the material folder.
 - :mod:`microfacet.capture`: the capture folder.
 - :mod:`microfacet.procedural`: analytic ground-truth materials.
+- :mod:`microfacet.ward_maps`: the Ward parameter folder (the ``ward`` BSDF's input).
+- :mod:`microfacet.occlusion`: which texels the LED bar hides from a camera.
+- :mod:`microfacet.reference`: the model evaluated in closed form at pixel rays.
+- :mod:`microfacet.errors`, :mod:`microfacet.files`, :mod:`microfacet.exr`: the one error
+  type of the formats, atomic files, EXR input and output.
 """
 from .errors import FormatError
 from .grid import DEFAULT_GRID, NDFGrid

@@ -172,8 +172,8 @@ def test_two_camera_capture_renders_each_cameras_view(two_camera_capture):
 
 def test_two_camera_samples_and_occlusion(two_camera_capture):
     _, folder, m = two_camera_capture
-    with pytest.raises(ValueError, match="pass camera="):
-        extract_samples(folder)
+    joined = extract_samples(folder)                    # both cameras, a view per sample
+    assert joined.n_lights == 36 and joined.wo.shape[0] == 36
     s = extract_samples(folder, camera=1)
     x = m.sample.texel_positions()[s.rows, s.cols]
     assert s.n_lights == 18
