@@ -86,15 +86,14 @@ def pooled_eta(eta_grid, misfit, labels, usable=None) -> tuple[np.ndarray, dict]
     for c in np.unique(labels):
         members = labels == c
         pick = members & use
-        if not pick.any():                      # nothing to pool: the middle of the range
-            tc = float(np.median(t))
-        else:
+        if pick.any():
             total = _log_misfit(misfit[pick]).sum(0)
-            tc = _parabola_minimum(t, total)
+            tc, at_bound = _parabola_minimum(t, total), int(np.argmin(total)) in (0, len(t) - 1)
+        else:                                   # nothing to pool: the middle of the range
+            tc, at_bound = float(np.median(t)), True
         eta[members] = 1.0 + np.exp(tc)
-        k = int(np.argmin(_log_misfit(misfit[pick]).sum(0))) if pick.any() else -1
         per_cluster[int(c)] = {"eta": float(1.0 + np.exp(tc)), "texels": int(members.sum()),
-                               "at_bound": k in (0, len(t) - 1)}
+                               "at_bound": at_bound}
     return eta, per_cluster
 
 
