@@ -25,11 +25,8 @@ search and the iteration at that η. A round starts from a :class:`_Start` and r
 :class:`_Round`; nothing else passes from one round to the next. With one fixed view, η
 and a_d are identified only through the shape prior, which is also the documented
 fallback in unobserved bins (docs/fitting.md). :func:`refit`, after synthesis (§6) has
-completed the NDFs, takes σ and the unobserved bins from the completed tables.
-
-Known limit: when one lobe of a two-lobe NDF lies mostly outside the observed patch
-(e.g. satin2 turned by ~120° for the default test rig), the per-texel fit can settle in
-a wrong (η, lobe) basin; such texels need synthesis and :func:`refit`.
+completed the NDFs, takes σ and the unobserved bins from the completed tables (known
+limits, such as a half-hidden second lobe: docs/fitting.md).
 """
 from __future__ import annotations
 
@@ -124,10 +121,9 @@ class PartialNDFFit:
     chunk : int
         Texels processed at once.
     raster, close : int
-        Define the observed region (:func:`fitter.splat.observed_region`).
+        The observed region (:func:`fitter.splat.observed_region`).
     init : None or array
-        The starting guess for σ: None (σ = 1 on the first pass, docs/method.md §5.4) or
-        tables (nt, nphi) / (N, nt, nphi) from which σ is computed.
+        σ's starting tables (nt, nphi) or (N, nt, nphi); None: σ = 1 first (§5.4).
     eta : None, float or (N,) array
         Fixes η (one value, or one per texel) instead of fitting it.
     min_samples : int
@@ -160,13 +156,10 @@ class PartialNDFFit:
         Normalised D, with the fallback lobe in unobserved bins.
     observed_, sampled_ : (N, nt, nphi) bool
         Bins in the observed region; bins that hold samples.
-    ks_, eta_, albedo_ : (N, 3), (N,), (N, 3)
-    lobe_ : (N, K, 6)
-        Fallback lobe coefficients (of k_s D; K = 2 for "auto").
-    lobe_count_ : (N,)
-        Lobes each texel uses.
-    ok_ : (N,) bool
-        Texels with enough samples.
+    ks_, eta_, albedo_, ok_ : (N, 3), (N,), (N, 3), (N,) bool
+        The texel's parameters; ``ok_``: it had enough samples.
+    lobe_, lobe_count_ : (N, K, 6), (N,)
+        Fallback lobe coefficients (of k_s D; K = 2 for "auto"); lobes each texel uses.
     history_ : array
         Mean relative change of the tables per iteration (all rounds in sequence).
     phase_histories_ : list
