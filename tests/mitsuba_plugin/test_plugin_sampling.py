@@ -20,9 +20,9 @@ CASES = [  # ndf, alpha_u, alpha_v, rotation (deg), albedo, theta_i (deg)
 ]
 
 
-def run_chi2(folder, wi, uv=(0.5, 0.5), sharp=False):
+def run_chi2(folder, wi, uv=(0.5, 0.5), sharp=False, res=None, ires=16):
     # Sharp lobes need finer cells for the harness to integrate the pdf accurately.
-    res, ires = (128, 16) if sharp else (64, 16)
+    res = res or (128 if sharp else 64)
     xml = f'<string name="filename" value="{folder}"/>'
     sample_func, pdf_func = chi2.BSDFAdapter("tabulated_microfacet", xml, wi=wi, uv=list(uv))
     test = chi2.ChiSquareTest(domain=chi2.SphericalDomain(), sample_func=sample_func,
@@ -43,3 +43,24 @@ def test_chi2_analytic_tables(tmp_path, ndf, au, av, rot, albedo, theta_i):
 def test_chi2_spatially_varying_texels(tmp_path, row, col, theta_i):
     folder = mixed_material(tmp_path / "m")
     run_chi2(folder, direction(theta_i, 140.0), uv=texel_uv(folder, row, col))
+
+
+#: The grid of issue 15: tabulated GGX and Beckmann at α 0.03-0.3, isotropic and 1:5
+#: anisotropic turned by 35°, θ_i 0-80°. The harness needs 256 cells (32² sub-cells) to
+#: integrate the piecewise-constant pdf over the tiny polar bins of the sharpest lobes: at
+#: 128 × 16 it rejects GGX α = 0.03 at 0° and 70° with a PDF sum of 1.08, and accepts them
+#: at 256 × 32. Two Beckmann α = 0.03 cases are still rejected there (p < 1e-4): a real
+#: mismatch of sampling and pdf for that narrowest lobe, open in issue 15.
+SHARP_GRID = [(ndf, a, min(a * k, 1.0), rot, th) for ndf in ("ggx", "beckmann") for a in (0.03, 0.05, 0.1, 0.3)
+              for k, rot in ((1, 0.0), (5, 35.0)) for th in (0, 45, 70, 80)]
+KNOWN_REJECTED = {("beckmann", 0.03, 0.03, 0.0, 0), ("beckmann", 0.03, 0.03, 0.0, 80)}
+
+
+@pytest.mark.parametrize("ndf,au,av,rot,theta_i", [
+    pytest.param(*c, marks=pytest.mark.xfail(strict=True, reason="issue 15: Beckmann α = 0.03 rejected"))
+    if c in KNOWN_REJECTED else c for c in SHARP_GRID],
+    ids=[f"{c[0]}-{c[1]}x{c[2]:.2f}-rot{c[3]:g}-th{c[4]}" for c in SHARP_GRID])
+def test_chi2_sharp_lobes(tmp_path, ndf, au, av, rot, theta_i):
+    folder = save(tabulate_material(ndf, au, av, rotation_deg=rot, eta=1.5, ks=0.5,
+                                    albedo=(0.0,) * 3), tmp_path / "m")
+    run_chi2(folder, direction(theta_i, 20.0), res=256, ires=32)
