@@ -46,21 +46,19 @@ def test_chi2_spatially_varying_texels(tmp_path, row, col, theta_i):
 
 
 #: The grid of issue 15: tabulated GGX and Beckmann at α 0.03-0.3, isotropic and 1:5
-#: anisotropic turned by 35°, θ_i 0-80°. The harness needs 256 cells (32² sub-cells) to
-#: integrate the piecewise-constant pdf over the tiny polar bins of the sharpest lobes: at
-#: 128 × 16 it rejects GGX α = 0.03 at 0° and 70° with a PDF sum of 1.08, and accepts them
-#: at 256 × 32. Two Beckmann α = 0.03 cases are still rejected there (p < 1e-4): a real
-#: mismatch of sampling and pdf for that narrowest lobe, open in issue 15.
+#: anisotropic turned by 35°, θ_i 0-80°. The harness integrates the pdf over each of its
+#: cells at ires² points, and the sharpest lobes put much of their mass into the tiny
+#: polar bins (the first ring ends 0.09° from the normal), where the pdf is a tall step:
+#: at 128 cells × 16² points it rejects GGX α = 0.03 at 0° and 70° (PDF sum 1.08 at 0°),
+#: at 256 × 32² Beckmann α = 0.03 at 0° and 80° (one cell 8.7 % off, 7σ); at 256 × 64²
+#: every case is accepted. So the sampler and pdf() agree; the α = 0.03 cases get 64².
 SHARP_GRID = [(ndf, a, min(a * k, 1.0), rot, th) for ndf in ("ggx", "beckmann") for a in (0.03, 0.05, 0.1, 0.3)
               for k, rot in ((1, 0.0), (5, 35.0)) for th in (0, 45, 70, 80)]
-KNOWN_REJECTED = {("beckmann", 0.03, 0.03, 0.0, 0), ("beckmann", 0.03, 0.03, 0.0, 80)}
 
 
-@pytest.mark.parametrize("ndf,au,av,rot,theta_i", [
-    pytest.param(*c, marks=pytest.mark.xfail(strict=True, reason="issue 15: Beckmann α = 0.03 rejected"))
-    if c in KNOWN_REJECTED else c for c in SHARP_GRID],
-    ids=[f"{c[0]}-{c[1]}x{c[2]:.2f}-rot{c[3]:g}-th{c[4]}" for c in SHARP_GRID])
+@pytest.mark.parametrize("ndf,au,av,rot,theta_i", SHARP_GRID,
+                         ids=[f"{c[0]}-{c[1]}x{c[2]:.2f}-rot{c[3]:g}-th{c[4]}" for c in SHARP_GRID])
 def test_chi2_sharp_lobes(tmp_path, ndf, au, av, rot, theta_i):
     folder = save(tabulate_material(ndf, au, av, rotation_deg=rot, eta=1.5, ks=0.5,
                                     albedo=(0.0,) * 3), tmp_path / "m")
-    run_chi2(folder, direction(theta_i, 20.0), res=256, ires=32)
+    run_chi2(folder, direction(theta_i, 20.0), res=256, ires=64 if au <= 0.03 else 32)
