@@ -1,11 +1,11 @@
-"""One η for the texels of one material: pooled least squares (docs/method.md §5.7, and
-§4 on why a single view cannot fix η per texel).
+"""One η for the texels of one material: the profile likelihood of their misfits
+(docs/method.md §5.7, and §4 on why a single view cannot fix η per texel).
 
 With one camera every light gives a texel one half vector, so a texel's own samples fix
 only the product F̂(i·h; η) D(h): its η is decided by the shape prior, and it scatters to
 the ends of the search range wherever the prior's shape is off. The texels of one
-material share η, and their misfits together have a minimum that the data decide. So the
-fit first records every texel's misfit of the prior on a common grid of η
+material share η, and their misfits together have a minimum that the data decide. So
+``fit --pool-eta`` first records every texel's misfit of the prior on a common grid of η
 (:func:`fitter.eta_search.eta_candidates`, log-spaced in η − 1), then each cluster of texels
 (one material; :func:`material_clusters`) takes the η of the largest likelihood: with a
 noise level of its own for every texel (the prior fits some texels far worse than others,

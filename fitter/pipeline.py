@@ -8,10 +8,9 @@ redoes σ, the observed bins, k_s and η with the completed tables (docs/method.
 :func:`fit_capture` runs it; ``fit-material fit`` is its command line.
 
 With ``--pool-eta`` (for a sample of one material, whatever its orientation pattern), a
-first pass searches η per texel and the whole fit then holds their median
-(:func:`pooled_eta`): with one view, a texel's NDF and Fresnel rise are confounded bin by
-bin, so its own η is fixed only by the shape prior and scatters (to the ends of the
-search range where the camera hides part of a lobe), while their median is stable.
+first pass records each texel's misfit over η and the whole fit then holds one η per
+material (:func:`fitter.eta_pool.pool_over_materials`): with one view, a texel's NDF and
+Fresnel rise are confounded bin by bin, so its own η is fixed only by the shape prior.
 
 Resumable: each chunk's result is a checkpoint file in the work folder (``--work``, by
 default ``.<MATERIAL>.work`` beside the output); a rerun with the same capture and
@@ -232,16 +231,16 @@ def _texel_maps(res, w, h, confidence=None) -> dict:
                 confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w))
 
 
-def _material(grid, res, w, h, synthesized=None, confidence=None, provenance=None) -> Material:
-    """One table per texel (index = texel number, rotation 0), with its masks."""
+def _material(grid, res, maps, w, h, synthesized=None, provenance=None) -> Material:
+    """One table per texel (index = texel number, rotation 0), with its masks and the
+    per-texel ``maps`` of :func:`_texel_maps`."""
     return Material(
         grid=grid, ndf=res["tables"], ndf_index=np.arange(w * h).reshape(h, w), rotation=0.0,
-        **_texel_maps(res, w, h, confidence), observed=np.asarray(res["observed"], bool),
+        **maps, observed=np.asarray(res["observed"], bool),
         synthesized=synthesized, provenance=provenance or {})
 
 
-def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=None,
-                         progress=True) -> Material:
+def _dictionary_material(grid, res, maps, w, h, atoms, provenance=None, progress=True) -> Material:
     """``atoms`` canonical NDFs with a per-texel index and rotation (docs/method.md §6's
     compact output; :func:`fitter.dictionary.to_dictionary`). The per-bin masks do not
     survive the compression; each texel's coverage (fraction of bins observed) does,
@@ -252,7 +251,7 @@ def _dictionary_material(grid, res, w, h, atoms, confidence=None, provenance=Non
     err = dictionary_error(grid, res["tables"], canonical, index, rotation)
     return Material(
         grid=grid, ndf=canonical, ndf_index=index.reshape(h, w), rotation=rotation.reshape(h, w),
-        **_texel_maps(res, w, h, confidence), coverage=observed_fraction(res["observed"]).reshape(h, w),
+        **maps, coverage=observed_fraction(res["observed"]).reshape(h, w),
         provenance={**(provenance or {}), "dictionary": {"atoms": len(canonical), "relative_error": err}})
 
 
@@ -344,7 +343,8 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         stats["pooled_eta"] = options["pooled_eta"] = clusters
     first, exclusions = run("fit")
     stats["iterations"] = len(first["history"])
-    partial = _material(grid, first, w, h, provenance={"stage": "partial", "capture": str(capture)})
+    partial = _material(grid, first, _texel_maps(first, w, h), w, h,
+                        provenance={"stage": "partial", "capture": str(capture)})
     res, synthesized, confidence, stages = first, None, None, ["partial fit"]
     if synthesis:
         from .synthesis import synthesize
@@ -357,20 +357,21 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         stats["synthesis"] = result.stats
         res, _ = run("refit", completed)
         stages += ["synthesis", "refit"]
+    maps = _texel_maps(res, w, h, confidence)
     provenance = {
         "source": "fit-material fit", "capture": str(capture), "stages": stages,
         "options": options, "fallback": None if synthesis else FALLBACK,
         "iterations": len(res["history"]),
         "history": [float(x) for x in res["history"]],
         "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
-        "fit_flags": flag_counts(_texel_maps(res, w, h)["fit_flags"]),
+        "fit_flags": flag_counts(maps["fit_flags"]),
         "cameras": manifest.n_cameras,
         "undetermined": [] if manifest.n_cameras > 1 else [ONE_VIEW],
         "exclusions": summarize_exclusions(exclusions)}
     if dictionary:
-        mat = _dictionary_material(grid, res, w, h, dictionary, confidence, provenance, progress)
+        mat = _dictionary_material(grid, res, maps, w, h, dictionary, provenance, progress)
     else:
-        mat = _material(grid, res, w, h, synthesized, confidence, provenance)
+        mat = _material(grid, res, maps, w, h, synthesized, provenance)
     mat.save(out)
     if not keep_work:      # the returned arrays may map files in it; POSIX keeps them readable
         shutil.rmtree(work, ignore_errors=True)
