@@ -58,6 +58,10 @@ def main(argv=None) -> int:
     else:
         print(f"skipping the RGL materials: {RGL_DIR} is absent")
     if args.only:
+        unknown = sorted(set(args.only) - {c[0] for c in cases})
+        if unknown:
+            ap.error(f"--only: no ground truth named {', '.join(unknown)}; "
+                     f"choose from {', '.join(c[0] for c in cases)}")
         cases = [c for c in cases if c[0] in args.only]
 
     cameras = None if args.second_camera is None else cameras_adding(args.second_camera, rig=args.rig)

@@ -52,16 +52,13 @@ _ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_
 def _task(chunk, keep_heap: bool):
     """A chunk's fit on a worker (:func:`fitter.pipeline._fit_chunk`): the checkpoint's
     path. Set per task rather than per worker, so that it holds on any cluster's workers,
-    however they were started: BLAS single-threaded (threadpoolctl, besides
-    :data:`_ONE_THREAD` of a local cluster), and freed memory kept as the client's
-    process does (:mod:`fitter.heap`; idempotent)."""
-    from threadpoolctl import threadpool_limits
-
+    however they were started: freed memory kept as the client's process does
+    (:mod:`fitter.heap`; idempotent). BLAS is single-threaded inside the chunk's fit
+    (:func:`fitter.pipeline._fit_chunk`), as in the client's process."""
     from .pipeline import _fit_chunk
     if keep_heap:
         heap.keep_freed_memory()
-    with threadpool_limits(limits=1):
-        return _fit_chunk(chunk)
+    return _fit_chunk(chunk)
 
 
 def make_client(jobs: int = 1, scheduler: str | None = None, *, timeout: str | None = None):

@@ -47,7 +47,7 @@ from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
 from .splat import FILL_RASTER, Splat, disk_stencil, observed_region, splat_and_fill
-from .validation import lobe_predicts_better, lobe_ratio, sample_folds, with_lobe
+from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
 
 #: η held during round 0 (a common dielectric).
 ETA_START = 1.5
@@ -117,12 +117,9 @@ class PartialNDFFit:
     max_iter, tol : int, float
         The σ/D fixed-point iteration of each round: at most ``max_iter`` iterations,
         stopping when the mean relative L2 change of the tables falls below ``tol``.
-    diffuse_percentile : float
-        Percentile of ρ for the first diffuse estimate.
-    n_eta : int
-        η candidates of the coarse search.
-    chunk : int
-        Texels processed at once.
+    diffuse_percentile, n_eta, chunk : float, int, int
+        Percentile of ρ for the first diffuse estimate; η candidates of the coarse
+        search; texels processed at once.
     raster, close : int
         The observed region (:func:`fitter.splat.observed_region`).
     init : None or array
@@ -134,12 +131,9 @@ class PartialNDFFit:
     lobes : int or "auto"
         Lobes in the shape prior: 1 for single-lobe materials, 2 for satin-like ones,
         or "auto": 1 or 2 per texel, chosen by misfit at the end of round 0 and then held.
-    sweeps, warm_sweeps : int
-        The prior's EM rounds (cold / warm-started).
-    dim_fraction : float
-        Fraction of the samples (the dimmest) used for a_d.
-    eta_rounds : int
-        η searches, each followed by the fixed-point iteration at that η.
+    sweeps, warm_sweeps, dim_fraction, eta_rounds : int, int, float, int
+        The prior's EM rounds (cold / warm-started); the fraction of the samples (the
+        dimmest) used for a_d; η searches, each followed by the iteration at that η.
     diffuse : {"prior", "percentile"}
         "prior": a_d from the prior's residual (docs/method.md §5.2 made exact);
         "percentile": the paper's low percentile only (biased high by the lobe's tails).
@@ -170,14 +164,14 @@ class PartialNDFFit:
     phase_histories_ : list
         The same per chunk and per round (round 0 at η = ETA_START, then after each η
         search).
-    n_iter_ : int
-        Iterations run (max over chunks).
-    residual_ : (N,)
-        The relative residual on each texel's samples (:func:`fitter.quality.relative_residual`).
+    n_iter_, residual_ : int, (N,)
+        Iterations run (max over chunks); the relative residual on each texel's samples
+        (:func:`fitter.quality.relative_residual`).
     eta_misfit_ : (N, n_eta)
         With ``eta_misfit``: the misfit at each η of :func:`~fitter.eta_search.eta_candidates`.
-    parametric_ : (N,) bool
-        The texels that took their lobe (step 8).
+    parametric_, joint_ : (N,) bool
+        The texels that took a parametric lobe (step 8); of those, the texels that took
+        their joint GGX fit (:mod:`fitter.joint_lobe`).
     """
 
     def __init__(self, grid: NDFGrid = DEFAULT_GRID, max_iter: int = 30, tol: float = 1e-4,
@@ -233,7 +227,7 @@ class PartialNDFFit:
         self.eta_, self.ok_ = np.zeros(n), np.zeros(n, bool)
         self.lobe_ = np.zeros((n, 2 if self.lobes == "auto" else self.lobes, 6))
         self.lobe_count_ = np.zeros(n, np.int64)
-        self.residual_, self.parametric_ = np.zeros(n), np.zeros(n, bool)
+        self.residual_, self.parametric_, self.joint_ = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
         self.eta_misfit_ = np.zeros((n, self.n_eta if self.eta_misfit else 0))
         histories, self.phase_histories_ = [], []
         fixed = None if self.eta is None else np.broadcast_to(np.asarray(self.eta, np.float64), (n,))
@@ -263,7 +257,7 @@ class PartialNDFFit:
         rounds = [self._round(c, self._first_start(s, c, fixed_eta))]
         for k in range(0 if fixed_eta is not None else self.eta_rounds):
             rounds.append(self._round(c, self._next_start(s, c, rounds[-1], first=(k == 0))))
-        self._store(sel, c, rounds[-1])
+        self._store(sel, s, c, rounds[-1])
         self.phase_histories_.append([r.changes for r in rounds])
         return np.concatenate([r.changes for r in rounds])
 
@@ -349,25 +343,29 @@ class PartialNDFFit:
                 break
         return _Round(start, tables, diffuse, ks, lobe, sigma, p, e, prior_s, np.array(changes))
 
-    def _store(self, sel, c: _ChunkInputs, r: _Round):
+    def _store(self, sel, s: TexelSamples, c: _ChunkInputs, r: _Round):
         """The chunk's result: the last round's estimates, table or lobe (step 8)."""
         n, ok = c.ok.size, c.ok
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, r.start.eta[None])
-        parametric = (c.ok & lobe_predicts_better(self.grid, c, r, fres)) if self.lobe_fallback else np.zeros(n, bool)
-        tables, ks = (with_lobe(parametric, r, *self._tabulate(c, r.e, r.lobe, with_ratio=False)[:2])
-                      if parametric.any() else (r.tables, r.ks))
+        # the joint fit would choose its own η: not with η fixed (pooled), nor from one view
+        joint = self.eta is None and s.camera is not None and len(np.unique(s.camera)) > 1
+        model, tables, ks, eta, diffuse = (held_out_choice(
+            self.grid, s, c, r, fres, lambda: self._tabulate(c, r.e, r.lobe, with_ratio=False)[:2],
+            lambda t: self._completed(c, t), joint)
+            if self.lobe_fallback else (np.full(n, TABLE, np.int8), r.tables, r.ks, r.start.eta, r.diffuse))
+        fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None])
         self.tables_[sel] = tables.reshape(n, *self.grid.shape)
-        self.parametric_[sel] = parametric
+        self.parametric_[sel], self.joint_[sel] = model != TABLE, model == JOINT
         self.observed_[sel] = (c.region & ok[:, None]).reshape(n, *self.grid.shape)
         self.sampled_[sel] = (c.sampled & ok[:, None]).reshape(n, *self.grid.shape)
         self.ks_[sel] = np.where(ok[:, None], ks, 0.0)
-        self.eta_[sel] = np.where(ok, r.start.eta, ETA_START)
-        self.albedo_[sel] = np.clip(np.pi * r.diffuse, 0.0, 1.0)
+        self.eta_[sel] = np.where(ok, eta, ETA_START)
+        self.albedo_[sel] = np.clip(np.pi * diffuse, 0.0, 1.0)
         self.ok_[sel] = ok
         self.lobe_[sel] = r.lobe.beta
         self.lobe_count_[sel] = r.lobe.counts if r.lobe.counts is not None else np.full(n, r.lobe.beta.shape[1])
         self.residual_[sel] = np.where(ok, relative_residual(
-            c.rho, c.valid, c.cos_i, fres, c.splat.gather(tables), r.sigma, r.diffuse, ks), np.inf)
+            c.rho, c.valid, c.cos_i, fres, c.splat.gather(tables), r.sigma, diffuse, ks), np.inf)
         if self.eta_misfit:
             t = np.repeat(np.log(eta_candidates(self.n_eta) - 1.0)[:, None], n, 1)
             misfit = prior_misfits(lambda e: self._prior(c, e, r.lobe, r.start.counts, search=True).residual,
@@ -397,6 +395,18 @@ class PartialNDFFit:
         return fit_prior(e, signal_weight(c.valid, e), c.feats_t, c.feats_q, c.cos4, self.lobes,
                          sweeps, warm, counts)
 
+    @staticmethod
+    def _completed(c: _ChunkInputs, tables):
+        """``tables`` (N, size); after synthesis (refit), their unobserved bins from the
+        completed table, scaled to the re-fitted observed bins by least squares over the
+        observed region."""
+        if c.base is None:
+            return tables
+        r, base = c.region, c.base
+        scale = np.sum(np.where(r, tables * base, 0.0), 1) / np.maximum(
+            np.sum(np.where(r, base * base, 0.0), 1), 1e-300)
+        return np.where(r, tables, scale[:, None] * base)
+
     def _tabulate(self, c: _ChunkInputs, e, lobe: LobeFit, with_ratio: bool = True):
         """Table of k_s D: prior × push-pulled ratio (1 without ``with_ratio``) in the observed
         region, the prior (:func:`refit`: the completed table) outside; k_s, D (§5.6)."""
@@ -407,14 +417,7 @@ class PartialNDFFit:
         if with_ratio:
             filled = splat_and_fill(g, c.splat, c.splat_disk, *lobe_ratio(c.valid, e, prior_s))
             ratio_b = np.where(c.region & (filled > 0), filled, 1.0)
-        tables = np.maximum(prior_b * ratio_b, 0.0)
-        if c.base is not None:
-            # After synthesis (refit): unobserved bins from the completed table, scaled to
-            # the re-fitted observed bins by least squares over the observed region.
-            r, base = c.region, c.base
-            scale = np.sum(np.where(r, tables * base, 0.0), 1) / np.maximum(
-                np.sum(np.where(r, base * base, 0.0), 1), 1e-300)
-            tables = np.where(r, tables, scale[:, None] * base)
+        tables = self._completed(c, np.maximum(prior_b * ratio_b, 0.0))
         ks_y = tables @ g.normalisation_weights
         return tables / np.maximum(ks_y, 1e-300)[:, None], ks_y, prior_s
 

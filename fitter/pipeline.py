@@ -60,7 +60,7 @@ ONE_VIEW = ("one camera: every light gives a texel one half vector, so its sampl
             "shadowing come from the shape prior, not from the data")
 
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "residual", "eta_misfit", "parametric",
-           "history")
+           "joint", "history")
 
 
 def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
@@ -98,10 +98,17 @@ class ChunkJob:
 
 
 def _fit_chunk(c: ChunkJob) -> Path:
-    """Samples, fit (partial, or refit of ``c.completed``) and checkpoint of one chunk."""
+    """Samples, fit (partial, or refit of ``c.completed``) and checkpoint of one chunk.
+    BLAS runs single-threaded wherever the chunk runs: its thread count changes the
+    order of the sums in matrix products, hence the last bits, and a chunk's result must
+    not depend on where it ran (a Dask worker has one thread, this process as many as
+    the cores)."""
+    from threadpoolctl import threadpool_limits
+
     samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
-    fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
-           else refit(samples, c.completed, c.grid, **c.options))
+    with threadpool_limits(limits=1):
+        fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
+               else refit(samples, c.completed, c.grid, **c.options))
     write_npz_atomic(c.checkpoint, **{k: getattr(fit, f"{k}_") for k in _ARRAYS},
                      exclusions=np.array(json.dumps(samples.exclusions)))
     return c.checkpoint
@@ -186,6 +193,7 @@ def _texel_maps(res, w, h, confidence=None) -> dict:
     ``confidence`` as the material's (H, W) maps."""
     ks, albedo, eta, flags = bounded_parameters(res["ks"], res["albedo"], res["eta"], res["ok"], res["residual"])
     flags |= np.where(np.asarray(res["parametric"], bool), FIT_FLAGS["parametric"], 0)
+    flags |= np.where(np.asarray(res["joint"], bool), FIT_FLAGS["joint_lobe"], 0)
     residual = np.nan_to_num(np.asarray(res["residual"], np.float64), nan=0.0, posinf=0.0)
     return dict(ks=ks.reshape(h, w, 3), eta=eta.reshape(h, w), albedo=albedo.reshape(h, w, 3),
                 fit_residual=residual.reshape(h, w), fit_flags=flags.reshape(h, w),

@@ -8,11 +8,14 @@ a flattened peak), but where the samples are few, noisy or misread by the model 
 carries their error into the table instead. K-fold cross-validation over the texel's
 own samples decides, per texel: the ratio splatted from K − 1 folds predicts the held-out
 fold, the lobe alone (ratio 1) predicts it too, and both errors are summed over the folds
-in image radiance (the sample's E error × F̂ n·i / (4 σ(i) σ(o))). A texel whose table
-predicts worse than its lobe on every fold takes the lobe in its observed region (a
-lobe that wins some folds and loses others is a tie, and the table stays), with the flag
-``parametric`` (:data:`microfacet.material.FIT_FLAGS`); its unobserved bins stay what the
-fit puts there (the lobe, then synthesis's completion). The lobe itself is fitted to
+in image radiance (the sample's E error × F̂ n·i / (4 σ(i) σ(o))). A second
+parametric candidate is the texel's joint GGX fit (:mod:`fitter.joint_lobe`: a_d, k_s,
+α_u, α_v, ψ and η fitted together on the radiance), refitted without each fold. A texel
+whose table predicts worse than the better of the two on every fold takes it in its
+observed region (a candidate that wins some folds and loses others is a tie, and the
+table stays), with the flag ``parametric`` (:data:`microfacet.material.FIT_FLAGS`); its
+unobserved bins stay what the fit puts there (the lobe, then synthesis's completion).
+A texel that takes its joint fit takes its a_d, k_s and η too. The lobe itself is fitted to
 every fold: it has a handful of parameters against the table's thousands of bins, so its
 advantage from seeing the held-out fold is small, and it is the model the table must beat.
 
@@ -25,6 +28,7 @@ import numpy as np
 
 from microfacet import ops
 
+from .joint_lobe import eta_determined, fit_joint_lobe, joint_fold_errors, joint_tables
 from .prior import signal_weight
 from .splat import splat_and_fill
 
@@ -79,10 +83,13 @@ def held_out_errors(grid, c, e, prior_s, scale, folds):
     return np.array(err_table), np.array(err_lobe)
 
 
-def lobe_predicts_better(grid, c, r, fresnel) -> np.ndarray:
-    """(N,) bool: the texels whose lobe predicts their held-out samples better than their
-    table on every fold (:func:`held_out_errors` over the folds ``c.folds``): a lobe that
-    wins some folds and loses others is a tie, and a tie keeps the table.
+#: The candidates of the held-out choice, in the order of the errors' first axis.
+TABLE, LOBE, JOINT = 0, 1, 2
+
+
+def table_errors(grid, c, r, fresnel) -> np.ndarray:
+    """Held-out errors (2, F, N) of the table and of the shape prior's lobe
+    (:func:`held_out_errors`, folds ``c.folds``) of the last round ``r``.
 
     Parameters
     ----------
@@ -94,8 +101,18 @@ def lobe_predicts_better(grid, c, r, fresnel) -> np.ndarray:
     """
     sig_i, sig_o = r.sigma
     scale = fresnel * c.cos_i / (4.0 * sig_i * sig_o)
-    err_table, err_lobe = held_out_errors(grid, c, r.e, r.prior_s, scale, c.folds)
-    return np.all(err_lobe < err_table, axis=0)
+    return np.array(held_out_errors(grid, c, r.e, r.prior_s, scale, c.folds))
+
+
+def choose_model(errors) -> np.ndarray:
+    """(N,) the candidate each texel renders: TABLE, LOBE or JOINT (the rows of
+    ``errors`` (M, F, N), held-out errors per fold). A parametric candidate may take the
+    texel if it predicts better than the table on every fold (a split verdict keeps the
+    table); of those that may, the one with the smaller total does."""
+    errors = np.asarray(errors)
+    beats = np.all(errors[1:] < errors[TABLE][None], axis=1)                # (M − 1, N)
+    total = np.where(beats, errors[1:].sum(1), np.inf)
+    return np.where(beats.any(0), 1 + np.argmin(total, axis=0), TABLE)
 
 
 def with_lobe(parametric, r, lobe_tables, lobe_ks_y):
@@ -106,3 +123,53 @@ def with_lobe(parametric, r, lobe_tables, lobe_ks_y):
     ks_y = r.ks @ ops.LUMINANCE
     colour = r.ks / np.where(ks_y > 0, ks_y, 1.0)[:, None]
     return tables, np.where(parametric[:, None], lobe_ks_y[:, None] * colour, r.ks)
+
+
+def with_joint(joint, model, completed, weights, tables, ks, eta, diffuse):
+    """Tables (N, size), k_s (N, 3), η (N,) and a_d/π (N, 3) with the texels ``joint``
+    taking their joint fit ``model`` (:mod:`fitter.joint_lobe`): its ``completed`` tables
+    (its D in the observed region), normalised with the grid's ``weights``, k_s scaled so
+    that k_s D stays what was fitted there, its η and albedo."""
+    p, j = model.params_, joint[:, None]
+    norm = completed @ weights
+    completed = completed / np.maximum(norm, 1e-300)[:, None]
+    return (np.where(j, completed, tables), np.where(j, p["ks"] * norm[:, None], ks),
+            np.where(joint, p["eta"], eta), np.where(j, p["albedo"] / np.pi, diffuse))
+
+
+def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed, joint: bool = True):
+    """Step 8 of :class:`fitter.partial.PartialNDFFit`: each texel's candidate
+    (:func:`choose_model`) and the chunk's tables (N, size), k_s (N, 3), η (N,) and a_d/π
+    (N, 3) with it.
+
+    Parameters
+    ----------
+    grid : NDFGrid
+        The tables' layout.
+    s : TexelSamples
+        The chunk's samples (for the joint fit).
+    c, r : chunk inputs and last round of :class:`fitter.partial.PartialNDFFit`
+    fresnel : ndarray, (Q, N)
+        F̂(i·h; η) at the samples, η of the round.
+    lobe_tables : callable
+        () → the lobe's tables (N, size) and k_s luminance (N,), computed only if a
+        texel takes its lobe.
+    completed : callable
+        Tables (N, size) → the same with the unobserved bins the fit keeps there.
+    joint : bool
+        Whether the joint fit is a candidate (where its η is determined:
+        :func:`fitter.joint_lobe.eta_determined`).
+    """
+    errors, fit = table_errors(grid, c, r, fresnel), None
+    if joint:
+        fit = fit_joint_lobe(s, c.valid)
+        joint_errors = np.where(eta_determined(fit), joint_fold_errors(s, c.valid, c.folds, fit), np.inf)
+        errors = np.concatenate([errors, joint_errors[None]])
+    model = np.where(c.ok, choose_model(errors), TABLE).astype(np.int8)
+    tables, ks, eta, diffuse = r.tables, r.ks, r.start.eta, r.diffuse
+    if (model == LOBE).any():
+        tables, ks = with_lobe(model == LOBE, r, *lobe_tables())
+    if (model == JOINT).any():
+        tables, ks, eta, diffuse = with_joint(model == JOINT, fit, completed(joint_tables(grid, fit)),
+                                              grid.normalisation_weights, tables, ks, eta, diffuse)
+    return model, tables, ks, eta, diffuse

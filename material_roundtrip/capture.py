@@ -51,18 +51,8 @@ def _check_camera_tables(cameras) -> list[dict]:
 
 def with_cameras(rig, cameras):
     """``rig`` with its cameras replaced by ``cameras`` (tables as the rig file's
-    ``cameras`` list): table k updates the rig's camera k (its keys replace those of the
-    table), a table beyond the rig's cameras starts as a copy of the primary camera, and
-    the rig's cameras beyond the list are dropped (:meth:`rig.config.RigConfig.with_overrides`)."""
-    from rig.config import RigConfig
-
-    cameras = _check_camera_tables(cameras)
-    rig = rig.with_overrides(cameras=cameras)
-    if rig.n_cameras > len(cameras):
-        d = rig.to_json()
-        d["cameras"] = d["cameras"][:len(cameras)]
-        rig = RigConfig.from_dict(d, rig.path)
-    return rig
+    ``cameras`` list; :meth:`rig.config.RigConfig.with_cameras`), checked first."""
+    return rig.with_cameras(_check_camera_tables(cameras))
 
 
 #: The keys a camera table of the reference geometry may have (it frames the sample itself).

@@ -56,6 +56,7 @@ FIT_FLAGS = {
     "poor_fit": 16,          # the model misses the texel's own samples (residual above POOR_FIT)
     "nonfinite": 32,         # a value was NaN or Inf and was replaced
     "parametric": 64,        # its own lobe predicted its held-out samples better than its table
+    "joint_lobe": 128,       # that lobe is its joint GGX fit, with the fit's own a_d, k_s and η
 }
 
 #: Relative residual (RMS of the model's error over RMS of the samples) above which a

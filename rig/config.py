@@ -416,13 +416,28 @@ class RigConfig:
         d = copy.deepcopy(self.data)
         for section, values in sections.items():
             if section == "cameras":
-                old = d.pop("cameras", None) or [d.pop("camera")]
-                d["cameras"] = [dict(old[k] if k < len(old) else old[0], **v)
-                                for k, v in enumerate(values)] + old[len(values):]
-                d["version"] = max(d["version"], 2)
+                old = _replace_cameras(d, values)
+                d["cameras"] += old[len(values):]
             elif section == "camera" and "cameras" in d:
                 for c in d["cameras"]:
                     c.update(values)
             else:
                 d.setdefault(section, {}).update(values)
         return RigConfig.from_dict(d, self.path)
+
+    def with_cameras(self, tables) -> "RigConfig":
+        """A copy with exactly ``len(tables)`` cameras: table k updates the rig's camera k
+        (a table beyond the rig's cameras starts as a copy of the primary one), and the
+        rig's cameras beyond the list are dropped."""
+        d = copy.deepcopy(self.data)
+        _replace_cameras(d, tables)
+        return RigConfig.from_dict(d, self.path)
+
+
+def _replace_cameras(d: dict, tables) -> list[dict]:
+    """Rig file dict ``d`` (version 2) with cameras ``tables`` (:meth:`RigConfig.with_cameras`);
+    returns the old camera tables."""
+    old = d.pop("cameras", None) or [d.pop("camera")]
+    d["cameras"] = [dict(old[k] if k < len(old) else old[0], **v) for k, v in enumerate(tables)]
+    d["version"] = max(d["version"], 2)
+    return old

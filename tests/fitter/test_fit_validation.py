@@ -44,6 +44,7 @@ def test_samples_of_the_lobes_own_family_take_the_lobe(tmp_path):
     mat, s, on, off = _fits(tmp_path, "ggx", 0.02, (12, 12), 1)
     assert on.parametric_.mean() >= 0.5
     assert not off.parametric_.any()
+    assert not on.joint_.any()            # one camera cannot fix η: no joint fit (fitter.joint_lobe)
     assert _ndf_error(on, s, mat).mean() <= 1.15 * _ndf_error(off, s, mat).mean()
     assert np.all(np.isfinite(on.tables_)) and np.all(on.tables_ >= 0)
     assert np.all((on.ks_ >= 0) & np.isfinite(on.ks_))
@@ -76,3 +77,48 @@ def test_with_several_cameras_each_camera_is_a_fold():
     camera = np.repeat([0, 1], 6)
     assert sample_folds(12, camera).tolist() == camera.tolist()
     assert sample_folds(12, np.zeros(12, int)).tolist() == sample_folds(12).tolist()
+
+
+def test_the_choice_rule():
+    """A parametric candidate must beat the table on every fold; of those that do, the
+    smaller total wins; a split verdict keeps the table."""
+    from fitter.validation import JOINT, LOBE, TABLE, choose_model
+    table = [[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0]]
+    lobe = [[0.5, 0.3, 0.5, 2.0], [0.5, 0.3, 0.5, 0.1]]
+    joint = [[0.4, 0.2, 2.0, 2.0], [0.4, 0.95, 0.1, 0.1]]
+    # texel 0: both beat the table, joint's total smaller; 1: lobe's smaller;
+    # 2: joint loses fold 0, lobe beats it on both; 3: neither beats it on every fold
+    got = choose_model([table, lobe, joint]).tolist()
+    assert got == [JOINT, LOBE, LOBE, TABLE]
+
+
+def _two_view_samples(folder, mat, lights):
+    """Ideal samples of ``mat`` from the 45° camera and a steep one (15° from the normal),
+    joined with their cameras (fitter.samples.join_samples)."""
+    from fitter.samples import join_samples
+    parts = []
+    for k, theta in enumerate((45.0, 15.0)):
+        write_reference_capture(folder / f"c{k}", test_manifest(texels=(3, 3), lights=lights,
+                                                                camera_theta_deg=theta), mat, seed=k)
+        parts.append(extract_samples(folder / f"c{k}"))
+    return join_samples(parts)
+
+
+def test_two_views_of_a_ggx_texel_take_its_joint_fit(tmp_path):
+    """Two views of an anisotropic GGX with η = 1.6: the joint fit (fitter.joint_lobe) is
+    the model itself and predicts both views better than the table and the shape prior,
+    whose η comes from the per-texel rule; the texels that take it take its η, k_s and
+    a_d, within a few per cent of the truth, and are flagged."""
+    mat = tabulate_material("ggx", 0.2, 0.35, rotation_deg=30.0, eta=1.6, ks=0.4, albedo=ALBEDO, texels=(3, 3))
+    s = _two_view_samples(tmp_path, mat, (12, 12))
+    fit = PartialNDFFit(lobes=1).fit(s)
+    j = fit.joint_
+    assert j.sum() >= 5 and np.all(fit.parametric_[j])
+    assert np.allclose(fit.eta_[j], 1.6, rtol=0.05)
+    assert np.allclose(fit.ks_[j], 0.4, rtol=0.05)
+    assert np.allclose(fit.albedo_[j], ALBEDO, atol=0.02)
+    n = s.n_texels
+    assert np.allclose(fit.tables_.reshape(n, -1) @ fit.grid.normalisation_weights, 1.0, rtol=1e-4)
+    fixed = PartialNDFFit(lobes=1, eta=1.5).fit(s)          # a pooled η: no joint candidate
+    assert not fixed.joint_.any()
+    assert FIT_FLAGS["joint_lobe"] == 128
