@@ -184,16 +184,9 @@ class AnalyticBaseline:
         return (np.take_along_axis(wi, idx[..., None], 0), wo, np.take_along_axis(rho, idx[..., None], 0),
                 np.take_along_axis(w2, idx, 0))
 
-    def _fit_chunk(self, wi, wo, rho, w2, start=None):
-        """Coarse grid search on ``grid_samples`` samples per texel (unless a ``start``
-        θ is given), then LM on ``lm_samples`` (the colours are solved on all samples
-        afterwards)."""
-        theta = self._grid_search(wi, wo, rho, w2) if start is None else self._clip(start.copy())
-        lwi, lwo, lrho, lw2 = self._take(wi, wo, rho, w2, self.lm_samples)
-        return self._levenberg_marquardt(lwi, lwo, lrho, lw2, theta)
-
-    def _grid_search(self, wi, wo, rho, w2):
-        """The best θ of the candidate grid per texel, on ``grid_samples`` samples."""
+    def _fit_chunk(self, wi, wo, rho, w2):
+        """Coarse grid search on ``grid_samples`` samples per texel, then LM on
+        ``lm_samples`` (the colours are solved on all samples afterwards)."""
         n = wi.shape[1]
         gwi, gwo, grho, gw2 = self._take(wi, wo, rho, w2, self.grid_samples)
         cands = self._grid()
@@ -204,7 +197,8 @@ class AnalyticBaseline:
             better = rss < best
             best = np.where(better, rss, best)
             theta[better] = c
-        return theta
+        lwi, lwo, lrho, lw2 = self._take(wi, wo, rho, w2, self.lm_samples)
+        return self._levenberg_marquardt(lwi, lwo, lrho, lw2, theta)
 
     def _levenberg_marquardt(self, wi, wo, rho, w2, theta):
         """Batched LM on the variable-projected residuals; texels that have converged
@@ -243,10 +237,8 @@ class AnalyticBaseline:
             active[a_idx[done]] = False
         return theta
 
-    def fit(self, samples, start=None) -> "AnalyticBaseline":
-        """Fit every texel of ``samples`` (a :class:`fitter.samples.TexelSamples`); with
-        ``start`` (N, len(theta_names)), e.g. another fit's ``theta_``, LM starts there
-        instead of from the grid search (the held-out fits of :mod:`fitter.validation`)."""
+    def fit(self, samples) -> "AnalyticBaseline":
+        """Fit every texel of ``samples`` (a :class:`fitter.samples.TexelSamples`)."""
         wi = np.asarray(samples.wi, np.float64)
         wo = np.asarray(samples.wo, np.float64)
         rho = np.nan_to_num(np.asarray(samples.rho, np.float64))
@@ -255,8 +247,7 @@ class AnalyticBaseline:
         thetas, albedo, ks, rss = [], [], [], []
         for a in range(0, n, self.chunk):   # bounded memory for any texel count
             s = slice(a, a + self.chunk)
-            theta = self._fit_chunk(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s],
-                                    None if start is None else np.asarray(start, np.float64)[s])
+            theta = self._fit_chunk(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s])
             al, k, r = self._rss(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s], theta)   # colours on all samples
             thetas.append(theta), albedo.append(al), ks.append(k), rss.append(r)
         theta = np.concatenate(thetas) if thetas else np.zeros((0, len(self.theta_names)))
