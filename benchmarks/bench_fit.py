@@ -1,5 +1,5 @@
-"""Benchmark of the per-texel partial fit (docs/method.md §5): texels per second and peak
-memory at 128² and 800² texels (the paper's size).
+"""Benchmark of the per-texel partial fit (docs/method.md §5): texels per second, samples
+per second (texels × images) and peak memory at 128² and 800² texels (the paper's size).
 
 Samples are generated directly from a known material (fitter.samples.reference_samples:
 exact BRDF values at the texel centres, the geometry of microfacet.reference.test_manifest)
@@ -10,6 +10,7 @@ chunk does the same work, independently of the others.
     .venv/bin/python benchmarks/bench_fit.py [--sizes 128 800] [--lights 20 20]
                                              [--malloc keep|default] [--compare-malloc]
                                              [--compare-jobs N [--jobs-size 64]]
+                                             [--baseline-commit COMMIT]
 
 ``--malloc keep`` (the default) runs with the heap setting ``fit-material`` uses
 (:func:`fitter.heap.keep_freed_memory`); ``--compare-malloc`` runs both settings, each in
@@ -19,11 +20,22 @@ its own process, and prints their ratio.
 partial fit only) on an ideal capture folder written for it (``--jobs-size``² texels,
 ``--lights``, closed form), with 1 and with N worker processes on the same chunks, and
 prints the speed-up; the materials must be identical.
+
+``--baseline-commit COMMIT`` times the same fit at an earlier commit: a temporary
+``git worktree add --detach`` of it (removed afterwards), run with this virtual
+environment's python and ``PYTHONPATH`` at the old tree, on the very samples this tree
+generated (saved to a file; :func:`time_fit` uses only what both commits have:
+``TexelSamples`` and ``PartialNDFFit(chunk, lobes).fit``). Both fits run in a fresh
+process each, after a warm-up fit of 16 texels (compiled kernels loaded), and the table
+gives both rows, the ratio of samples/s and the largest relative differences of the
+two fits' tables, k_s, albedo and η.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -34,43 +46,67 @@ from pathlib import Path
 
 import numpy as np
 
-from fitter.pipeline import fit_capture
 from fitter.heap import keep_freed_memory
 from fitter.partial import PartialNDFFit
 from fitter.samples import reference_samples
 from microfacet.procedural import tabulate_material
-from microfacet.reference import test_manifest, write_reference_capture
+from microfacet.reference import test_manifest
 
 
-def run(size, lights, chunk, max_chunks, lobes, ndf):
+def bench_samples(size, lights, chunk, max_chunks, ndf):
+    """The benchmark's capture: reference samples of ``chunk × max_chunks`` texels (at
+    most size²) spread over a size² concentric-GGX sample."""
     manifest = test_manifest(texels=(size, size), lights=lights, image_size=(64, 64))
     mat = tabulate_material(ndf, 0.15, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2,
                             albedo=(0.4, 0.3, 0.2), texels=(size, size), pattern="concentric")
     n_total = size * size
     n = min(n_total, chunk * max_chunks)
     sel = np.linspace(0, n_total - 1, n).astype(np.int64)   # spread over the sample
-    t0 = time.perf_counter()
-    samples = reference_samples(manifest, mat, texels=sel)
-    t_samples = time.perf_counter() - t0
+    return reference_samples(manifest, mat, texels=sel)
+
+
+def _partial_fit(chunk, lobes):
+    """``PartialNDFFit(chunk, lobes)`` under either name of the lobes parameter (``n_lobes``
+    before the held-out choice of lobe), so that :func:`time_fit` runs at older commits."""
+    import inspect
+    name = "lobes" if "lobes" in inspect.signature(PartialNDFFit).parameters else "n_lobes"
+    return PartialNDFFit(chunk=chunk, **{name: lobes})
+
+
+def time_fit(samples, chunk, lobes, warm_up: bool = False):
+    """The timed fit of ``samples``: texels/s, samples/s (texels × images), iterations,
+    peak traced memory, and the fit. With ``warm_up``, a fit of 16 texels first (compiled
+    kernels loaded, lookup caches filled), untimed."""
+    if warm_up:
+        _partial_fit(chunk, lobes).fit(samples.subset(slice(0, min(16, samples.n_texels))))
+    n, q = samples.n_texels, samples.n_lights
     tracemalloc.start()
     t0 = time.perf_counter()
-    fit = PartialNDFFit(chunk=chunk, lobes=lobes).fit(samples)
+    fit = _partial_fit(chunk, lobes).fit(samples)
     t_fit = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    rate = n / t_fit
-    return dict(size=size, texels=n_total, timed=n, lights=int(np.prod(lights)),
-                iters=fit.n_iter_, rate=rate, eta_total_s=n_total / rate,
-                peak_mib=peak / 2**20, samples_s=t_samples)
+    return dict(timed=n, images=q, iters=int(fit.n_iter_), rate=n / t_fit, samples_rate=n * q / t_fit,
+                fit_s=t_fit, peak_mib=peak / 2**20), fit
 
 
-HEADER = (f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>9} "
+def run(size, lights, chunk, max_chunks, lobes, ndf):
+    t0 = time.perf_counter()
+    samples = bench_samples(size, lights, chunk, max_chunks, ndf)
+    t_samples = time.perf_counter() - t0
+    r, _ = time_fit(samples, chunk, lobes)
+    return dict(r, size=size, texels=size * size, lights=int(np.prod(lights)),
+                eta_total_s=size * size / r["rate"], samples_s=t_samples)
+
+
+HEADER = (f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>9} {'samples/s':>10} "
           f"{'full fit (s)':>12} {'peak MiB (fit)':>14} {'max RSS MiB':>11}")
 
 
 def _row(r) -> str:
     return (f"{r['size']:>5}x{r['size']:<4} {r['timed']:>7} {r['lights']:>6} {r['iters']:>5} "
-            f"{r['rate']:>9.1f} {r['eta_total_s']:>12.0f} {r['peak_mib']:>14.0f} {r['rss_mib']:>11.0f}")
+            f"{r['rate']:>9.1f} {r['samples_rate']:>10.0f} {r['eta_total_s']:>12.0f} {r['peak_mib']:>14.0f} "
+            f"{r['rss_mib']:>11.0f}")
 
 
 def compare_malloc(argv) -> None:
@@ -92,6 +128,8 @@ def compare_malloc(argv) -> None:
 
 def compare_jobs(size, lights, chunk, jobs, lobes, ndf) -> None:
     """``fit_capture`` with 1 and with ``jobs`` worker processes on one capture folder."""
+    from fitter.pipeline import fit_capture
+    from microfacet.reference import write_reference_capture
     keep_freed_memory()
     mat = tabulate_material(ndf, 0.15, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2,
                             albedo=(0.4, 0.3, 0.2), texels=(size, size), pattern="concentric")
@@ -117,6 +155,81 @@ def compare_jobs(size, lights, chunk, jobs, lobes, ndf) -> None:
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 
+#: The fitted arrays that --baseline-commit compares between the two commits.
+COMPARED = ("tables_", "ks_", "albedo_", "eta_")
+
+
+def _save_samples(samples, path) -> None:
+    np.savez(path, **{f.name: getattr(samples, f.name) for f in dataclasses.fields(samples)
+                      if isinstance(getattr(samples, f.name), np.ndarray)})
+
+
+def _load_samples(path):
+    """TexelSamples of this tree's code from :func:`_save_samples`' file (the fields it has)."""
+    from fitter.samples import TexelSamples
+    with np.load(path) as z:
+        return TexelSamples(**{f.name: z[f.name] for f in dataclasses.fields(TexelSamples) if f.name in z.files})
+
+
+def fit_saved_samples(samples_path, out_path, chunk, lobes) -> None:
+    """The child process of --baseline-commit: :func:`time_fit` on saved samples, the
+    fitted arrays to ``out_path``, one JSON line of timings to stdout."""
+    r, fit = time_fit(_load_samples(samples_path), chunk, lobes, warm_up=True)
+    np.savez(out_path, **{k: np.asarray(getattr(fit, k)) for k in COMPARED})
+    print(json.dumps(r), flush=True)
+
+
+def _fit_in(tree: Path, samples_path, out_path, chunk, lobes, malloc) -> dict:
+    """:func:`fit_saved_samples` in a fresh process that imports the packages of ``tree``."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--fit-saved", str(samples_path), str(out_path),
+           "--chunk", str(chunk), "--lobes", str(lobes), "--malloc", malloc]
+    p = subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(tree)), cwd=tree, capture_output=True, text=True)
+    if p.returncode:
+        sys.exit(f"the fit in {tree} failed:\n{p.stderr}")
+    return json.loads([line for line in p.stdout.splitlines() if line.startswith("{")][-1])
+
+
+def _relative_differences(a, b):
+    """Per texel, max |a − b| over its entries / max |b|; the largest and the median."""
+    a, b = (np.asarray(x, np.float64).reshape(len(x), -1) for x in (a, b))
+    d = np.abs(a - b).max(1) / np.maximum(np.abs(b).max(1), 1e-300)
+    return float(d.max()), float(np.median(d))
+
+
+def compare_commit(commit, sizes, lights, chunk, max_chunks, lobes, ndf, malloc) -> None:
+    """This tree's fit and that of ``commit`` (a temporary worktree), on the same samples."""
+    root = Path(__file__).resolve().parents[1]
+    sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", commit], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    print(f"ground truth {ndf}, {lobes}-lobe prior, chunks of {chunk} texels, malloc {malloc}; "
+          f"this tree against {sha}, each fit in its own process after a warm-up")
+    with tempfile.TemporaryDirectory() as tmp:
+        old = Path(tmp) / "tree"
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(old), sha], check=True,
+                       capture_output=True)
+        try:
+            print(f"{'code':>10} " + HEADER)
+            for size in sizes:
+                samples = bench_samples(size, lights, chunk, max_chunks, ndf)
+                path = Path(tmp) / "samples.npz"
+                _save_samples(samples, path)
+                rows = {}
+                for label, tree in (("this tree", root), (sha, old)):
+                    r = _fit_in(tree, path, Path(tmp) / f"{label.replace(' ', '_')}.npz", chunk, lobes, malloc)
+                    rows[label] = r = dict(r, size=size, lights=int(np.prod(lights)), eta_total_s=size * size / r["rate"],
+                                           rss_mib=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+                    print(f"{label:>10} " + _row(r), flush=True)
+                print(f"{size}x{size}: samples/s this tree / {sha} = "
+                      f"×{rows['this tree']['samples_rate'] / rows[sha]['samples_rate']:.2f}")
+                with np.load(Path(tmp) / "this_tree.npz") as new, np.load(Path(tmp) / f"{sha}.npz") as ref:
+                    diffs = ", ".join("{} {:.2g} (median {:.2g})".format(k.rstrip("_"), *_relative_differences(new[k], ref[k]))
+                                      for k in COMPARED)
+                print(f"  relative differences per texel, max: {diffs}")
+        finally:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(old)], check=False)
+            subprocess.run(["git", "-C", str(root), "worktree", "prune"], check=False)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 800])
@@ -131,8 +244,18 @@ def main():
     ap.add_argument("--compare-jobs", type=int, default=None, metavar="N",
                     help="time fit-material fit with 1 and N worker processes")
     ap.add_argument("--jobs-size", type=int, default=64, help="texels per side for --compare-jobs")
+    ap.add_argument("--baseline-commit", metavar="COMMIT",
+                    help="also time the fit at COMMIT (a temporary worktree) on the same samples")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--fit-saved", nargs=2, metavar=("SAMPLES", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.malloc == "keep" and (a.fit_saved or a.baseline_commit):
+        keep_freed_memory()
+    if a.fit_saved:
+        return fit_saved_samples(*a.fit_saved, a.chunk, a.lobes)
+    if a.baseline_commit:
+        return compare_commit(a.baseline_commit, a.sizes, tuple(a.lights), a.chunk, a.max_chunks, a.lobes,
+                              a.ndf, a.malloc)
     if a.compare_jobs:
         return compare_jobs(a.jobs_size, tuple(a.lights), a.chunk, a.compare_jobs, a.lobes, a.ndf)
     if a.compare_malloc:

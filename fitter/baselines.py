@@ -36,6 +36,8 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid, rotate_z
 from microfacet.material import Material
 from microfacet.ward_maps import WardMaps
 
+from . import baseline_kernels as kernels
+
 #: Bounds of the roughness and of the GGX baseline's index of refraction during fitting:
 #: η from the floor of ops.ETA_FIT_RANGE (why it is not 1 is said there) to that of
 #: dense dielectrics.
@@ -72,17 +74,15 @@ def ward_lobe(wi, wo, alpha_u, alpha_v, angle):
 
 def ggx_lobe(wi, wo, alpha_u, alpha_v, angle, eta):
     """F̂ D_GGX / (4 σ(i) σ(o)) of docs/method.md §2 with an anisotropic GGX NDF turned by
-    ``angle`` about n; (Q, N). ``wo`` (N, 3) or (Q, N, 3): σ(o) is computed at its shape."""
-    h = half_vectors(wi, wo)
-    d = analytic.ggx(rotate_z(h, -angle), alpha_u, alpha_v)
-
-    def sigma(k):  # projected area = (k·n)(1 + Λ) for Smith GGX (Heitz 2014)
-        return np.maximum(k[..., 2], 1e-9) * (1.0 + analytic.ggx_lambda(rotate_z(k, -angle),
-                                                                        alpha_u, alpha_v))
-
-    fr = ops.fresnel_normalised(ops.NP, np.sum(wi * h, -1), eta)
-    g = ops.specular_brdf(1.0, fr, d, sigma(wi), sigma(wo))
-    return np.where((wi[..., 2] > 0) & (wo[..., 2] > 0), g, 0.0)
+    ``angle`` about n, σ(k) = (k·n)(1 + Λ(k)) for Smith GGX (Heitz 2014); (Q, N). ``wo``
+    (N, 3) or (Q, N, 3). One compiled pass over the samples
+    (:func:`fitter.baseline_kernels.ggx_lobe`)."""
+    wi = np.asarray(wi, np.float64)
+    wo = np.broadcast_to(np.asarray(wo, np.float64), wi.shape)
+    n = wi.shape[1]
+    au, av, psi, e = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64), (n,)))
+                      for x in (alpha_u, alpha_v, angle, eta))
+    return kernels.ggx_lobe(wi, wo, au, av, psi, e)
 
 
 # -- the fit: variable projection + grid search + batched Levenberg–Marquardt ------------
@@ -92,24 +92,16 @@ def _solve_colours(g, rho, w2):
     ``g`` (Q, N), ``rho`` (Q, N, 3), ``w2`` (Q, N) (zero for invalid samples).
     Returns the albedo a_d = π d (N, 3), k_s (N, 3) and the weighted RSS (N,).
     """
-    s11 = w2.sum(0)[:, None]
-    s1g = (w2 * g).sum(0)[:, None]
-    sgg = (w2 * g * g).sum(0)[:, None]
-    s1r = np.einsum("qn,qnc->nc", w2, rho)
-    sgr = np.einsum("qn,qnc->nc", w2 * g, rho)
-    det = s11 * sgg - s1g * s1g
-    ok = det > 1e-12 * np.maximum(s11 * sgg, 1e-300)
-    safe = np.where(ok, det, 1.0)
-    d = np.where(ok, (sgg * s1r - s1g * sgr) / safe, s1r / np.maximum(s11, 1e-300))
-    k = np.where(ok, (s11 * sgr - s1g * s1r) / safe, 0.0)
-    # Active set: a negative lobe means diffuse only; then clip d and re-solve k.
-    d = np.where(k < 0, s1r / np.maximum(s11, 1e-300), d)
-    d = np.clip(d, 0.0, 1.0 / np.pi)
-    k = np.maximum((sgr - d * s1g) / np.maximum(sgg, 1e-300), 0.0)
-    k = np.where(sgg > 0, k, 0.0)
-    res = d[None] + k[None] * g[..., None] - rho
-    rss = np.einsum("qn,qnc->n", w2, res * res)
-    return np.pi * d, k, rss
+    albedo, ks, rss, _ = kernels.solve_colours(*(np.ascontiguousarray(a, np.float64) for a in (g, rho, w2)), False)
+    return albedo, ks, rss
+
+
+def _per_sample(wi, wo, rho, w2):
+    """Samples as the compiled kernels take them: float64, ``wo`` (Q, N, 3) (a broadcast
+    view for one camera)."""
+    wi = np.ascontiguousarray(wi, np.float64)
+    return (wi, np.broadcast_to(np.asarray(wo, np.float64), wi.shape), np.ascontiguousarray(rho, np.float64),
+            np.ascontiguousarray(w2, np.float64))
 
 
 def _weights(samples):
@@ -158,9 +150,8 @@ class AnalyticBaseline:
 
     def _residuals(self, wi, wo, rho, w2, theta):
         g = self._lobe(wi, wo, self._decode(theta))
-        a, k, rss = _solve_colours(g, rho, w2)
-        r = np.sqrt(w2)[..., None] * (a[None] / np.pi + k[None] * g[..., None] - rho)
-        return r.transpose(1, 0, 2).reshape(len(theta), -1), rss
+        _, _, rss, r = kernels.solve_colours(*(np.ascontiguousarray(a, np.float64) for a in (g, rho, w2)), True)
+        return r.reshape(len(theta), -1), rss
 
     @staticmethod
     def _subset(wi, rho, w2, k):
@@ -390,6 +381,19 @@ class AnisotropicGGX(AnalyticBaseline):
 
     def _lobe(self, wi, wo, p):
         return ggx_lobe(wi, wo, p["alpha_u"], p["alpha_v"], p["angle"], p["eta"])
+
+    def _fit_chunk(self, wi, wo, rho, w2):
+        """:meth:`AnalyticBaseline._fit_chunk` compiled, one texel at a time
+        (:func:`fitter.baseline_kernels.ggx_grid_search`, :func:`~fitter.baseline_kernels.ggx_levenberg_marquardt`)."""
+        cands = self._grid()
+        p = self._decode(cands)
+        gwi, gwo, grho, gw2 = _per_sample(*self._take(wi, wo, rho, w2, self.grid_samples))
+        theta = cands[kernels.ggx_grid_search(gwi, gwo, grho, gw2, p["alpha_u"], p["alpha_v"], p["angle"], p["eta"])]
+        lo = np.log([ALPHA_MIN, ALPHA_MIN, np.nan, GGX_ETA_RANGE[0] - 1.0])
+        hi = np.log([ALPHA_MAX, ALPHA_MAX, np.nan, GGX_ETA_RANGE[1] - 1.0])
+        lo[2], hi[2] = -np.inf, np.inf                  # ψ is taken mod π, not clipped
+        return kernels.ggx_levenberg_marquardt(*_per_sample(*self._take(wi, wo, rho, w2, self.lm_samples)),
+                                               np.ascontiguousarray(theta), lo, hi, self.max_iter, self.tol)
 
     def to_material(self, height: int, width: int, grid: NDFGrid = DEFAULT_GRID,
                     log_step: float = 0.02) -> Material:

@@ -40,9 +40,10 @@ from microfacet import ops
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
+from . import lobe_kernels
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
-from .prior import LobeFit, fit_prior, noise_misfit, signal_weight, slope_features
+from .prior import LobeFit, bin_features, fit_prior, noise_misfit, signal_weight, slope_features
 from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
@@ -402,12 +403,11 @@ class PartialNDFFit:
         region, the prior (:func:`refit`: the completed table) outside; k_s, D (§5.6)."""
         g = self.grid
         prior_s = lobe.evaluate(c.feats_q, c.cos4)
-        prior_b = lobe.evaluate_shared(*slope_features(g.centre_directions.reshape(-1, 3)))
-        ratio_b = 1.0
         if with_ratio:
             filled = splat_and_fill(g, c.splat, c.splat_disk, *lobe_ratio(c.valid, e, prior_s))
-            ratio_b = np.where(c.region & (filled > 0), filled, 1.0)
-        tables = np.maximum(prior_b * ratio_b, 0.0)
+            tables = lobe.times_ratio(*bin_features(g), filled, c.region)
+        else:
+            tables = np.maximum(lobe.evaluate_shared(*bin_features(g)), 0.0)
         if c.base is not None:
             # After synthesis (refit): unobserved bins from the completed table, scaled to
             # the re-fitted observed bins by least squares over the observed region.
@@ -416,7 +416,8 @@ class PartialNDFFit:
                 np.sum(np.where(r, base * base, 0.0), 1), 1e-300)
             tables = np.where(r, tables, scale[:, None] * base)
         ks_y = tables @ g.normalisation_weights
-        return tables / np.maximum(ks_y, 1e-300)[:, None], ks_y, prior_s
+        tables /= np.maximum(ks_y, 1e-300)[:, None]
+        return tables, ks_y, prior_s
 
 
 def _specular(c: _ChunkInputs, diffuse, sig_i, sig_o):
@@ -428,8 +429,8 @@ def _specular(c: _ChunkInputs, diffuse, sig_i, sig_o):
 
 def _relative_change(tables, previous) -> float:
     """The stopping test's measure: mean over texels of ‖D − D_previous‖ / ‖D_previous‖."""
-    num = np.linalg.norm(tables - previous, axis=1)
-    return float(np.mean(num / np.maximum(np.linalg.norm(previous, axis=1), 1e-30)))
+    return float(lobe_kernels.relative_change(np.ascontiguousarray(tables, np.float64),
+                                              np.ascontiguousarray(previous, np.float64)))
 
 
 def refit(samples: TexelSamples, completed_tables, grid: NDFGrid = DEFAULT_GRID,

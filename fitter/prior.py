@@ -19,8 +19,11 @@ unobserved bins (docs/fitting.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+
+from . import lobe_kernels as kernels
 
 #: Samples with E below this fraction of the texel's peak carry no weight in the lobe fit.
 SIGNAL_FLOOR = 1e-3
@@ -50,6 +53,12 @@ def slope_features(h):
     return np.stack([np.ones_like(sx), sx, sy, sx * sx, sy * sy, sx * sy], -1), cz ** 4
 
 
+@lru_cache(maxsize=4)
+def bin_features(grid):
+    """:func:`slope_features` of the bin centres of ``grid`` (an NDFGrid), computed once."""
+    return slope_features(grid.centre_directions.reshape(-1, 3))
+
+
 def signal_weight(valid, e):
     """1 for bright samples, falling linearly below 1% of the texel's peak, 0 below
     SIGNAL_FLOOR: dim samples' relative errors are dominated by the diffuse part."""
@@ -70,14 +79,25 @@ class LobeFit:
 
     def evaluate(self, feats, cos4):
         """E at per-texel directions: features (..., N, 6), cos⁴θ (..., N) → (..., N)."""
+        if feats.ndim == 3 and np.ndim(cos4) == 2:        # at the samples (Q, N): compiled
+            return kernels.lobes_at_samples(*self._common(feats, cos4))
         y = np.matmul(feats[..., None, :], self.beta.transpose(0, 2, 1))[..., 0, :]
         return np.sum(1.0 / np.maximum(y, 1e-9) ** 2, -1) / cos4
 
     def evaluate_shared(self, feats, cos4):
         """E of every texel at common directions: features (M, 6), cos⁴θ (M,) → (N, M)."""
-        n, l = self.beta.shape[:2]
-        y = (self.beta.reshape(n * l, 6) @ feats.T).reshape(n, l, -1)
-        return np.sum(1.0 / np.maximum(y, 1e-9) ** 2, 1) / cos4[None]
+        return kernels.lobes_at_directions(*self._common(feats, cos4))
+
+    def times_ratio(self, feats, cos4, ratio, region):
+        """max(E · r, 0) (N, M) of every texel at common directions (features (M, 6),
+        cos⁴θ (M,)): r = ``ratio`` (N, M) where ``region`` (N, M) and ratio > 0, else 1
+        (:func:`fitter.lobe_kernels.lobes_times_ratio`)."""
+        return kernels.lobes_times_ratio(*self._common(feats, cos4), np.ascontiguousarray(ratio, np.float64),
+                                         np.ascontiguousarray(region, bool))
+
+    def _common(self, feats, cos4):
+        return (np.ascontiguousarray(self.beta, np.float64), np.ascontiguousarray(feats, np.float64),
+                np.ascontiguousarray(cos4, np.float64))
 
 
 # -- one lobe in GGX form ------------------------------------------------------------------
@@ -130,19 +150,11 @@ def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
     are ignored; a texel with none gets a negligible lobe.
     """
     power = LOBE_WEIGHT_POWER if power is None else power
-    pos = e > 0
-    y = np.where(pos, 1.0 / np.sqrt(np.where(pos, e * cos4, 1.0)), 0.0)
-    emax = np.max(np.where(pos, e, 0.0), axis=0, keepdims=True)
-    w = np.where(pos, weight * e * cos4 * (e / np.maximum(emax, 1e-300)) ** power, 0.0).T
-    xw = feats_t * w[..., None]
-    xwt = xw.transpose(0, 2, 1)
-    m = np.matmul(xwt, feats_t)                                          # (N, 6, 6)
-    b = np.matmul(xwt, y.T[..., None])[..., 0]
+    m, b, wsum, y_min = kernels.lobe_normal_equations(   # Xᵀ W X, Xᵀ W y (compiled)
+        *(np.ascontiguousarray(a, np.float64) for a in (e, weight, feats_t, cos4)), float(power))
     m += 1e-9 * np.trace(m, axis1=1, axis2=2)[:, None, None] * np.eye(6) + 1e-30 * np.eye(6)
     beta = np.linalg.solve(m, b[..., None])[..., 0]
-    empty = w.sum(1) <= 0
-    beta[empty] = NO_LOBE
-    y_min = np.min(np.where(w.T > 0, y, np.inf), axis=0)
+    beta[wsum <= 0] = NO_LOBE
     return _positive_lobe(beta, np.where(np.isfinite(y_min), y_min, 1e6), alpha_max)
 
 

@@ -16,6 +16,8 @@ from microfacet import ops
 from microfacet.grid import NDFGrid
 from microfacet.tables import SIGMA_GRID
 
+from .splat_kernels import gather
+
 
 @lru_cache(maxsize=4)
 def _sigma_matrix(grid: NDFGrid, sigma_grid: NDFGrid) -> np.ndarray:
@@ -41,13 +43,14 @@ class SigmaLookup:
                                            sigma_grid.n_theta, sigma_grid.n_phi)
         idx = np.stack(idx)                                           # (4, Q+1, N)
         used, inv = np.unique(idx, return_inverse=True)
-        self.idx = inv.reshape(idx.shape)
+        # per texel (N, Q+1, 4), as fitter.splat_kernels.gather takes a stencil
+        self.idx = np.ascontiguousarray(inv.reshape(idx.shape).transpose(2, 1, 0), np.int64)
+        self.w = np.ascontiguousarray(np.stack(np.broadcast_arrays(*self.w), -1).transpose(1, 0, 2))
         self.S = _sigma_matrix(grid, sigma_grid)[used]                # (U, size)
 
     def __call__(self, tables):
         """σ(i) (Q, N) and σ(o) ((1, N) for one view, (Q, N) per sample) for flat
         tables (N, size)."""
         cells = tables.astype(np.float32) @ self.S.T                  # (N, U)
-        n = np.arange(cells.shape[0])[None, :]
-        s = sum(wk * cells[n, ik] for ik, wk in zip(self.idx, self.w)).astype(np.float64)
+        s = gather(self.idx, self.w, cells)                           # the bilinear lookup
         return s[:self.q], s[self.q:]

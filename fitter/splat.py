@@ -25,6 +25,8 @@ import scipy.sparse as sp
 
 from microfacet.grid import NDFGrid
 
+from . import splat_kernels as kernels
+
 #: Cells per side of the raster over the projected disk on which holes in the observed
 #: region are filled (:func:`splat_and_fill`); a cell is 1/32 of the disk's radius
 #: (≈ 1.8° near the pole), about the spacing of the rig's half vectors.
@@ -36,78 +38,45 @@ FULL_WEIGHT = 0.25
 
 class Splat:
     """Weighted bilinear splatting of per-sample values (Q, N) of N texels into N grids of
-    ``size`` cells, for a fixed stencil (4 × (Q, N) flat cell indices and weights): the
-    indices are offset per texel once, so each call is one ``bincount`` per sum."""
+    ``size`` cells, for a fixed stencil (4 × (Q, N) cell indices and weights), held per
+    texel (N, Q, 4) for the compiled kernels of :mod:`fitter.splat_kernels`."""
 
     def __init__(self, stencil, size: int):
         idx, w = stencil
         q, n = idx[0].shape
         self.n, self.size = n, size
-        self.flat = np.concatenate([(np.arange(n)[None, :] * size + ik).ravel() for ik in idx])
-        self.w = np.concatenate([np.broadcast_to(wk, (q, n)).ravel() for wk in w]).astype(np.float32)
+        self.idx = np.ascontiguousarray(np.stack(idx, -1).transpose(1, 0, 2), dtype=np.int32)
+        self.w = np.ascontiguousarray(np.stack([np.broadcast_to(wk, (q, n)) for wk in w], -1)
+                                      .transpose(1, 0, 2), dtype=np.float32)
 
     def __call__(self, values, weights):
         """Weighted means (0 where no weight) and summed weights, both (N, size)."""
-        wv = self.w * np.tile(np.ravel(weights), 4)
-        den = self._sum(wv)
-        num = self._sum(wv * np.tile(np.ravel(values), 4))
-        return np.where(den > 0, num / np.maximum(den, 1e-300), 0.0), den
+        return kernels.splat_sums(self.idx, self.w, _per_sample(values), _per_sample(weights), self.size)
 
     def weights(self, weights):
         """The summed weights alone (N, size), as :meth:`__call__` returns them."""
-        return self._sum(self.w * np.tile(np.ravel(weights), 4))
+        return kernels.splat_weights(self.idx, self.w, _per_sample(weights), self.size)
 
     def gather(self, tables):
         """The adjoint of splatting: flat tables (N, size) interpolated bilinearly at the
         samples, (Q, N) (the lookup ``eval`` makes, on the stencil's own cells)."""
-        taps = np.asarray(tables, np.float64).ravel()[self.flat] * self.w
-        return taps.reshape(4, -1, self.n).sum(0)
+        return kernels.gather(self.idx, self.w, np.ascontiguousarray(tables, np.float64))
 
-    def _sum(self, stencil_values):
-        return np.bincount(self.flat, stencil_values, self.n * self.size).reshape(self.n, self.size)
+
+def _per_sample(a):
+    """Per-sample values as the kernels take them: (Q, N) float64, C order."""
+    return np.ascontiguousarray(a, np.float64)
 
 
 # -- push-pull (Gortler et al. 1996) -------------------------------------------------------
 def push_pull(values, weights):
     """Fill (N, a, b) ``values`` where ``weights`` (in [0, 1]) are low, from a pyramid of
     weighted averages (Gortler et al. 1996: 2 × 2 blocks down, bilinear up, edges
-    clamped); bins with weight 1 keep their values. Computed in float32."""
+    clamped); bins with weight 1 keep their values. Computed in float32
+    (:func:`fitter.splat_kernels.push_pull`)."""
     w = np.clip(weights, 0.0, 1.0).astype(np.float32)
     v = np.where(w > 0, values, 0.0).astype(np.float32)
-    return _push_pull(v * w, w)
-
-
-def _push_pull(vw, w):
-    """Push-pull on premultiplied values ``vw`` = v·w; returns the filled v."""
-    _, na, nb = w.shape
-    v = np.where(w > 0, vw / np.maximum(w, 1e-30), 0.0)
-    if na <= 1 or nb <= 1:
-        return v
-    if na % 2 or nb % 2:
-        vw = np.pad(vw, ((0, 0), (0, na % 2), (0, nb % 2)))
-        w = np.pad(w, ((0, 0), (0, na % 2), (0, nb % 2)))
-    ws, vs = _sum2x2(w), _sum2x2(vw)
-    clamp = np.minimum(ws, 1.0)
-    coarse = _push_pull(vs * (clamp / np.maximum(ws, 1e-30)), clamp)
-    # bilinear, not block-constant, so that holes get no steps at block edges
-    up = _upsample2(_upsample2(coarse, 1), 2)[:, :na, :nb]
-    wf = w[:, :na, :nb]
-    return wf * v + (1.0 - wf) * up
-
-
-def _sum2x2(a):
-    """Sums of 2 × 2 blocks of (N, 2a, 2b) → (N, a, b)."""
-    return a[:, 0::2, 0::2] + a[:, 1::2, 0::2] + a[:, 0::2, 1::2] + a[:, 1::2, 1::2]
-
-
-def _upsample2(a, axis: int):
-    """Twice as many cells along ``axis``, linear between cell centres, edges clamped."""
-    a = np.moveaxis(a, axis, -1)
-    p = np.concatenate([a[..., :1], a, a[..., -1:]], -1)
-    out = np.empty(a.shape[:-1] + (2 * a.shape[-1],), a.dtype)
-    out[..., 0::2] = 0.75 * a + 0.25 * p[..., :-2]
-    out[..., 1::2] = 0.75 * a + 0.25 * p[..., 2:]
-    return np.moveaxis(out, -1, axis)
+    return kernels.push_pull(np.ascontiguousarray(v * w), np.ascontiguousarray(w))
 
 
 # -- filling on the projected disk ---------------------------------------------------------
@@ -124,12 +93,20 @@ def disk_stencil(h, raster: int):
 
 
 @lru_cache(maxsize=4)
-def _bin_disk_lookup(grid: NDFGrid, raster: int) -> sp.csr_matrix:
-    """Bilinear lookup of the grid's bin centres on the disk raster, as a sparse
-    (raster², bins) matrix: ``cells @ M`` interpolates every texel's raster at once."""
+def _bin_disk_stencil(grid: NDFGrid, raster: int):
+    """Bilinear stencil of the grid's bin centres on the disk raster: (bins, 4) cell
+    indices and weights."""
     idx, w = disk_stencil(grid.centre_directions.reshape(-1, 3), raster)
-    bins = np.tile(np.arange(grid.size), 4)
-    return sp.csr_matrix((np.concatenate(w), (np.concatenate(idx), bins)), shape=(raster * raster, grid.size))
+    return np.stack(idx, -1).astype(np.int64), np.stack(w, -1).astype(np.float64)
+
+
+@lru_cache(maxsize=4)
+def _bin_disk_lookup(grid: NDFGrid, raster: int) -> sp.csr_matrix:
+    """The same as a sparse (raster², bins) matrix: ``cells @ M`` interpolates every
+    texel's raster at once."""
+    idx, w = _bin_disk_stencil(grid, raster)
+    bins = np.repeat(np.arange(grid.size), 4)
+    return sp.csr_matrix((w.ravel(), (idx.ravel(), bins)), shape=(raster * raster, grid.size))
 
 
 def fill_on_disk(grid: NDFGrid, splat: Splat, values, weights, raster: int = FILL_RASTER):
@@ -149,10 +126,12 @@ def fill_on_disk(grid: NDFGrid, splat: Splat, values, weights, raster: int = FIL
 def splat_and_fill(grid: NDFGrid, splat: Splat, splat_disk: Splat, values, weights):
     """Per-sample ``values`` (Q, N) splatted into the grid's bins (``splat``): (N, grid.size).
     Bins of little sample weight (summed < FULL_WEIGHT) blend towards the values filled
-    over the projected disk (:func:`fill_on_disk`, ``splat_disk`` at FILL_RASTER)."""
-    polar, den = splat(values, weights)
-    weight = np.minimum(den / FULL_WEIGHT, 1.0)
-    return weight * polar + (1.0 - weight) * fill_on_disk(grid, splat_disk, values, weights)
+    over the projected disk (:func:`fill_on_disk`, ``splat_disk`` at FILL_RASTER); one
+    compiled pass per texel (:func:`fitter.splat_kernels.splat_and_fill`)."""
+    raster = int(round(np.sqrt(splat_disk.size)))
+    lut_idx, lut_w = _bin_disk_stencil(grid, raster)
+    return kernels.splat_and_fill(splat.idx, splat.w, splat_disk.idx, splat_disk.w, _per_sample(values),
+                                  _per_sample(weights), lut_idx, lut_w, grid.size, raster, FULL_WEIGHT)
 
 
 # -- the observed region -------------------------------------------------------------------

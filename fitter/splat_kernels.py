@@ -1,0 +1,193 @@
+"""Compiled kernels of :mod:`fitter.splat`: splatting, push-pull and the fill of the
+ratio table, one texel at a time (numba, compiled once and cached on disk).
+
+The numpy forms of these steps make a pass over (N, bins) and (N, raster²) arrays per
+operation, and at 2048 texels those arrays are tens of MiB; here each texel's bins,
+raster and pyramid stay in the cache. The arithmetic is that of the numpy forms (the
+push-pull in float32, the sums in float64); only the order of the sums differs.
+
+Layouts: a stencil is (N, Q, 4) cell indices (int32, local to the texel's grid) and
+weights (float32); per-sample values and weights are (Q, N) as the fit holds them.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+@numba.njit(cache=True, nogil=True)
+def _accumulate(idx, w, values, weights, t, num, den):
+    """Texel ``t``'s weighted splat into ``num`` (Σ w v) and ``den`` (Σ w)."""
+    for q in range(idx.shape[1]):
+        wq = weights[q, t]
+        if wq == 0.0:
+            continue
+        vq = values[q, t]
+        for k in range(4):
+            a = w[t, q, k] * wq
+            c = idx[t, q, k]
+            den[c] += a
+            num[c] += a * vq
+
+
+@numba.njit(cache=True, nogil=True)
+def splat_sums(idx, w, values, weights, size):
+    """Weighted means (0 where no weight) and summed weights, (N, size) each."""
+    n = idx.shape[0]
+    mean, den = np.zeros((n, size)), np.zeros((n, size))
+    num = np.empty(size)
+    for t in range(n):
+        num[:] = 0.0
+        _accumulate(idx, w, values, weights, t, num, den[t])
+        for c in range(size):
+            if den[t, c] > 0.0:
+                mean[t, c] = num[c] / max(den[t, c], 1e-300)
+    return mean, den
+
+
+@numba.njit(cache=True, nogil=True)
+def splat_weights(idx, w, weights, size):
+    """The summed weights (N, size) alone."""
+    n = idx.shape[0]
+    den = np.zeros((n, size))
+    for t in range(n):
+        for q in range(idx.shape[1]):
+            wq = weights[q, t]
+            for k in range(4):
+                den[t, idx[t, q, k]] += w[t, q, k] * wq
+    return den
+
+
+@numba.njit(cache=True, nogil=True)
+def gather(idx, w, tables):
+    """Flat tables (N, size) interpolated at the samples with the stencil: (Q, N)."""
+    n, q = idx.shape[0], idx.shape[1]
+    out = np.empty((q, n))
+    for t in range(n):
+        for j in range(q):
+            s = 0.0
+            for k in range(4):
+                s += tables[t, idx[t, j, k]] * w[t, j, k]
+            out[j, t] = s
+    return out
+
+
+# -- push-pull (Gortler et al. 1996) on one texel's raster, float32 ------------------------------
+@numba.njit(cache=True, nogil=True)
+def _unpremultiply(vw, w):
+    v = np.empty_like(vw)
+    for i in range(vw.shape[0]):
+        for j in range(vw.shape[1]):
+            v[i, j] = vw[i, j] / max(w[i, j], np.float32(1e-30)) if w[i, j] > 0 else np.float32(0.0)
+    return v
+
+
+@numba.njit(cache=True, nogil=True)
+def _pull(vw, w):
+    """The next level down: 2 × 2 block sums (zero beyond odd edges), weights clamped
+    to 1 and the values rescaled with them."""
+    na, nb = vw.shape
+    ma, mb = (na + 1) // 2, (nb + 1) // 2
+    cvw, cw = np.empty((ma, mb), np.float32), np.empty((ma, mb), np.float32)
+    for i in range(ma):
+        for j in range(mb):
+            ws, vs = np.float32(0.0), np.float32(0.0)
+            for di, dj in ((0, 0), (1, 0), (0, 1), (1, 1)):
+                a, b = 2 * i + di, 2 * j + dj
+                if a < na and b < nb:
+                    ws += w[a, b]
+                    vs += vw[a, b]
+            clamp = min(ws, np.float32(1.0))
+            cw[i, j] = clamp
+            cvw[i, j] = vs * (clamp / max(ws, np.float32(1e-30)))
+    return cvw, cw
+
+
+@numba.njit(cache=True, nogil=True)
+def _push(v, w, coarse):
+    """``v`` (weights ``w``) blended towards the bilinear upsampling of ``coarse``
+    (linear between cell centres, edges clamped; rows first, then columns)."""
+    na, nb = v.shape
+    ma, mb = coarse.shape
+    rows = np.empty((na, mb), np.float32)
+    for i in range(na):
+        c = i // 2
+        o = max(c - 1, 0) if i % 2 == 0 else min(c + 1, ma - 1)
+        for j in range(mb):
+            rows[i, j] = np.float32(0.75) * coarse[c, j] + np.float32(0.25) * coarse[o, j]
+    for i in range(na):
+        for j in range(nb):
+            c = j // 2
+            o = max(c - 1, 0) if j % 2 == 0 else min(c + 1, mb - 1)
+            up = np.float32(0.75) * rows[i, c] + np.float32(0.25) * rows[i, o]
+            v[i, j] = w[i, j] * v[i, j] + (np.float32(1.0) - w[i, j]) * up
+    return v
+
+
+@numba.njit(cache=True, nogil=True)
+def push_pull_one(vw, w):
+    """Push-pull of one raster of premultiplied values ``vw`` = v·w (float32): the
+    filled v."""
+    levels = [(vw, w)]
+    while levels[-1][0].shape[0] > 1 and levels[-1][0].shape[1] > 1:
+        levels.append(_pull(levels[-1][0], levels[-1][1]))
+    v = _unpremultiply(levels[-1][0], levels[-1][1])
+    for k in range(len(levels) - 2, -1, -1):
+        v = _push(_unpremultiply(levels[k][0], levels[k][1]), levels[k][1], v)
+    return v
+
+
+@numba.njit(cache=True, nogil=True)
+def push_pull(vw, w):
+    """Push-pull of N rasters (N, a, b) of premultiplied values (float32)."""
+    out = np.empty_like(vw)
+    for t in range(vw.shape[0]):
+        out[t] = push_pull_one(vw[t], w[t])
+    return out
+
+
+# -- the ratio table of fitter.splat.splat_and_fill ------------------------------------------------
+@numba.njit(cache=True, nogil=True)
+def _disk_raster(num, den, raster, full):
+    """The disk raster's means and weights min(Σw / ``full``, 1), premultiplied,
+    float32, as push-pull takes them."""
+    vw, wr = np.empty((raster, raster), np.float32), np.empty((raster, raster), np.float32)
+    for i in range(raster):
+        for j in range(raster):
+            c = i * raster + j
+            d = den[c]
+            wc = np.float32(min(max(d / full, 0.0), 1.0))
+            v = np.float32(num[c] / max(d, 1e-300)) if d > 0.0 and wc > 0 else np.float32(0.0)
+            wr[i, j] = wc
+            vw[i, j] = v * wc
+    return vw, wr
+
+
+@numba.njit(cache=True, nogil=True)
+def splat_and_fill(pidx, pw, didx, dw, values, weights, lut_idx, lut_w, size, raster, full):
+    """Per texel: ``values`` (Q, N) splatted with ``weights`` into the grid's bins
+    (stencil ``pidx``, ``pw``) and onto the disk raster (``didx``, ``dw``); the raster
+    filled by push-pull and interpolated at the bin centres (``lut_idx``, ``lut_w``:
+    (size, 4)); each bin blends from its own mean towards the filled value as its
+    summed weight falls below ``full`` (fitter.splat.FULL_WEIGHT). Returns (N, size)."""
+    n = pidx.shape[0]
+    out = np.empty((n, size))
+    num, den = np.empty(size), np.empty(size)
+    cnum, cden = np.empty(raster * raster), np.empty(raster * raster)
+    for t in range(n):
+        num[:] = 0.0
+        den[:] = 0.0
+        cnum[:] = 0.0
+        cden[:] = 0.0
+        _accumulate(pidx, pw, values, weights, t, num, den)
+        _accumulate(didx, dw, values, weights, t, cnum, cden)
+        vw, wr = _disk_raster(cnum, cden, raster, full)
+        filled = push_pull_one(vw, wr).ravel()
+        for b in range(size):
+            fill = 0.0
+            for k in range(4):
+                fill += filled[lut_idx[b, k]] * lut_w[b, k]
+            d = den[b]
+            polar = num[b] / max(d, 1e-300) if d > 0.0 else 0.0
+            wb = min(d / full, 1.0)
+            out[t, b] = wb * polar + (1.0 - wb) * fill
+    return out
