@@ -47,7 +47,9 @@ def world_name(url: str) -> str:
 
 @pytest.mark.parametrize("fault, recovered_from", [
     (f"alarm@{G1_STEP1}", "ALARM:1"),            # a limit trips halfway through a move
-    (f"softreset@{G4_STEP1}", "ALARM:3"),        # reset while the carriage moves
+    # reset while the carriage moves; on a loaded machine the reset can land after the
+    # carriage stopped, where the firmware sends no ALARM:3 and the banner is the sign
+    (f"softreset@{G4_STEP1}", ("ALARM:3", "reset unexpectedly")),
     (f"softreset@{G1_STEP1}", "reset unexpectedly"),   # reset while idle
     (f"power@{G1_STEP1}&down=2", "read failed"),       # controller killed, restarted
 ])
@@ -56,7 +58,8 @@ def test_fault_is_recovered_and_the_images_equal_a_clean_run(tmp_path, clean, fa
     rig, full, m = clean
     g, led = urls(gantry_opts=f"faults={fault}", timescale=0.05)
     got = run_capture(tmp_path / "cap", MATERIAL, rig, g, led, progress=False)
-    assert any(recovered_from in r for r in got.rig["recoveries"]), got.rig["recoveries"]
+    signs = recovered_from if isinstance(recovered_from, tuple) else (recovered_from,)
+    assert any(sign in r for r in got.rig["recoveries"] for sign in signs), got.rig["recoveries"]
     assert port_state(g)["faults"].fired and port_state(g).get("overlaps", 0) == 0
     same_images(tmp_path / "cap", full)
     assert journal_indices(tmp_path / "cap") == list(range(len(m.images)))
