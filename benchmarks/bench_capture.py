@@ -5,7 +5,9 @@
 Rows: Mitsuba render only (SimulatedCamera, default resolution), and the full default
 capture (scenes/rig.json, emulated GRBL and LED board at realistic timing, EXR writes,
 journal, manifest, integrity check) for a Lambertian and a tabulated anisotropic GGX
-sample (64 x 64 texels). Target: the default capture in under 2 minutes on 2 cores.
+sample (64 x 64 texels), in images per second and samples per second (texel × image:
+each image holds one sample of every texel). Target: the default capture in under 2
+minutes on 2 cores.
 """
 from __future__ import annotations
 
@@ -57,9 +59,10 @@ def main():
     c = rig.camera()
     print(f"default rig: {c.width} x {c.height} px, {len(rig.gantry_positions())} gantry steps "
           f"x {rig.led_count} LEDs = {n_plan} images")
-    print(f"{'case':34s} {'images':>7s} {'wall s':>8s} {'images/s':>9s}")
+    texels = mat.width * mat.height           # each image gives every texel one sample
+    print(f"{'case':34s} {'images':>7s} {'wall s':>8s} {'images/s':>9s} {'samples/s':>10s}")
     for case, n, dt in rows:
-        print(f"{case:34s} {n:7d} {dt:8.2f} {n / dt:9.1f}")
+        print(f"{case:34s} {n:7d} {dt:8.2f} {n / dt:9.1f} {n * texels / dt:10.3g}")
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -1,5 +1,6 @@
-"""Benchmark of the per-texel partial fit (docs/method.md §5): texels per second and peak
-memory at 128² and 800² texels (the paper's size).
+"""Benchmark of the per-texel partial fit (docs/method.md §5): texels per second, samples
+per second (texel × image: one sample per texel and light) and peak memory at 128² and
+800² texels (the paper's size).
 
 Samples are generated directly from a known material (fitter.samples.reference_samples:
 exact BRDF values at the texel centres, the geometry of microfacet.reference.test_manifest)
@@ -64,13 +65,15 @@ def run(size, lights, chunk, max_chunks, lobes, ndf):
                 peak_mib=peak / 2**20, samples_s=t_samples)
 
 
-HEADER = (f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>9} "
+HEADER = (f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>9} {'samples/s':>10} "
           f"{'full fit (s)':>12} {'peak MiB (fit)':>14} {'max RSS MiB':>11}")
 
 
 def _row(r) -> str:
+    """One line of :data:`HEADER`; samples/s counts texel × image (one light, one image)."""
     return (f"{r['size']:>5}x{r['size']:<4} {r['timed']:>7} {r['lights']:>6} {r['iters']:>5} "
-            f"{r['rate']:>9.1f} {r['eta_total_s']:>12.0f} {r['peak_mib']:>14.0f} {r['rss_mib']:>11.0f}")
+            f"{r['rate']:>9.1f} {r['rate'] * r['lights']:>10.3g} {r['eta_total_s']:>12.0f} "
+            f"{r['peak_mib']:>14.0f} {r['rss_mib']:>11.0f}")
 
 
 def compare_malloc(argv) -> None:
@@ -103,14 +106,15 @@ def compare_jobs(size, lights, chunk, jobs, lobes, ndf) -> None:
         capture = write_reference_capture(Path(tmp) / "capture", test_manifest(texels=(size, size),
                                           lights=lights), mat)
         print(f"(capture written in {time.perf_counter() - t0:.0f} s)")
-        print(f"{'jobs':>5} {'wall s':>8} {'texels/s':>9} {'speed-up':>8}")
+        print(f"{'jobs':>5} {'wall s':>8} {'texels/s':>9} {'samples/s':>10} {'speed-up':>8}")
         walls, mats = {}, {}
         for j in (1, jobs):
             t0 = time.perf_counter()
             mats[j] = fit_capture(capture, Path(tmp) / f"m{j}", chunk=chunk, lobes=lobes, jobs=j,
                                   synthesis=False, progress=False).material
             walls[j] = time.perf_counter() - t0
-            print(f"{j:>5} {walls[j]:>8.1f} {n / walls[j]:>9.1f} {walls[1] / walls[j]:>8.2f}", flush=True)
+            print(f"{j:>5} {walls[j]:>8.1f} {n / walls[j]:>9.1f} {n * lights[0] * lights[1] / walls[j]:>10.3g} "
+                  f"{walls[1] / walls[j]:>8.2f}", flush=True)
     same = all(np.array_equal(getattr(mats[1], k), getattr(mats[jobs], k)) for k in ("ndf", "ks", "eta", "albedo"))
     print(f"identical materials: {'yes' if same else 'NO'}; max RSS of one worker "
           f"{resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.0f} MiB, of this process "

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from fitter.pipeline import SchedulerUnreachable, WorkerDied, fit_capture
+from fitter.pipeline import DEFAULT_ATOMS, DENSE_LIMIT, SchedulerUnreachable, WorkerDied, fit_capture
 from fitter.samples import summarize_exclusions
 
 from .options import grid_options, lobes_option
@@ -43,7 +43,10 @@ from .options import grid_options, lobes_option
 @click.option("--keep-work", is_flag=True, help="keep the checkpoint folder after success")
 @click.option("--dictionary", "atoms", type=click.IntRange(min=1), default=None, metavar="K",
               help="write K canonical NDFs with a per-texel index and rotation instead of one "
-                   "table per texel (for large samples: 7.9 GB of tables at 800² texels)")
+                   f"table per texel; the default above {DENSE_LIMIT} (256²) texels, with "
+                   f"K = {DEFAULT_ATOMS} (one table per texel is 7.9 GB at 800²)")
+@click.option("--dense", is_flag=True,
+              help="one table per texel whatever the size (not with --dictionary)")
 @click.option("-j", "--jobs", type=click.IntRange(min=-1), default=1, show_default=True,
               help="chunks fitted at once, on a local Dask cluster of JOBS worker processes (-1: one "
                    "per core; memory × jobs; see --chunk for how many chunks there are)")
@@ -51,7 +54,7 @@ from .options import grid_options, lobes_option
               help="fit the chunks on the Dask cluster of this scheduler (tcp://HOST:8786); the "
                    "work folder must be on storage all its workers see")
 def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, eta_clusters, lobe_fallback, grid,
-        no_synthesis, strict, restart, keep_work, atoms, jobs, scheduler):
+        no_synthesis, strict, restart, keep_work, atoms, dense, jobs, scheduler):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
     if eta is not None:
         pool_eta = False          # a fixed η needs no search
@@ -60,6 +63,10 @@ def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, eta_clus
                                  param_hint="--jobs")
     if scheduler and jobs != 1:
         raise click.UsageError("give either -j/--jobs (a local cluster) or --scheduler (an existing one)")
+    if dense and atoms is not None:
+        raise click.UsageError("give either --dense or --dictionary K, not both")
+    if dense:
+        atoms = 0                 # fit_capture: 0 is one table per texel, None the size's default
     try:
         r = fit_capture(capture, out, work=work, chunk=chunk, max_iter=max_iter, tol=tol, lobes=lobes,
                         eta=eta, pool_eta=pool_eta, eta_clusters=eta_clusters, lobe_fallback=lobe_fallback,

@@ -16,6 +16,7 @@ import scipy.fft
 from tqdm.auto import tqdm
 
 from microfacet.grid import NDFGrid
+from microfacet.streaming import read_rows
 
 from .synthesis_accel import band_sums, chunk_ranges, cluster_representatives, unit_descriptors
 from .synthesis_match import (ExampleSpectra, TargetSpectra, Turnable, correlations_paired,
@@ -67,7 +68,8 @@ def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
     full = np.ones((1,) + grid.shape, bool)
     desc = np.empty((n, 32), np.float32)
     for a, b in chunk_ranges(n, chunk):
-        g, _ = shape_features(tables[a:b], np.broadcast_to(full, (b - a,) + grid.shape))
+        known = np.broadcast_to(full, (b - a,) + grid.shape)
+        g, _ = shape_features(read_rows(tables, a, b, np.float32), known)
         desc[a:b] = _rotation_invariant_descriptors(grid, g)
     k = int(min(n_atoms, n))
     labels, ref_idx, slot = cluster_representatives(desc, k, seed) if k > 1 else (
@@ -83,7 +85,7 @@ def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
     rotation = np.empty(n, np.float32)
     for a, b in tqdm(chunk_ranges(n, chunk), desc="dictionary", disable=not progress, leave=False):
         known = np.broadcast_to(full, (b - a,) + grid.shape)
-        d = np.asarray(tables[a:b], np.float32)
+        d = read_rows(tables, a, b, np.float32)
         g, _ = shape_features(d, known)
         ts = TargetSpectra(g, known)
         idx = index[a:b]
@@ -104,7 +106,7 @@ def dictionary_error(grid: NDFGrid, tables, canonical, index, rotation, chunk: i
     normalisation (so up to scale), all texels pooled."""
     num = den = 0.0
     for a, b in chunk_ranges(len(tables), chunk):
-        t = grid.normalise(np.asarray(tables[a:b], np.float64))
+        t = grid.normalise(read_rows(tables, a, b, np.float64))
         r = grid.rotate(canonical[index[a:b]], rotation[a:b])
         num += float(((r - t) ** 2).sum())
         den += float((t ** 2).sum())

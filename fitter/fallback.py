@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from microfacet.grid import NDFGrid
+from microfacet.streaming import read_rows, release
 
 
 def fallback_fill(grid: NDFGrid, tables, observed, *, out=None, chunk: int = 8192):
@@ -48,8 +49,8 @@ def fallback_fill(grid: NDFGrid, tables, observed, *, out=None, chunk: int = 819
         out = np.empty((n, nt, nphi), np.float32)
     j2 = np.arange(2 * nphi)
     for a in range(0, n, chunk):
-        d = np.asarray(tables[a:a + chunk], dtype=np.float32)
-        m = np.asarray(observed[a:a + chunk], dtype=bool)
+        d = read_rows(tables, a, a + chunk, np.float32)
+        m = read_rows(observed, a, a + chunk, bool)
         # nearest observed bin before and after each bin, periodic in φ (doubled axis)
         m2 = np.concatenate([m, m], axis=2)
         prev = np.maximum.accumulate(np.where(m2, j2, -1), axis=2)[..., nphi:]
@@ -66,6 +67,7 @@ def fallback_fill(grid: NDFGrid, tables, observed, *, out=None, chunk: int = 819
         along = np.where(has[..., None], along, 0.0)
         filled = np.where(has[..., None], along, _continue_rings(grid, along, has))
         out[a:a + chunk] = np.where(m, d, filled)
+        release(out[a:a + chunk])
     return out
 
 
@@ -106,6 +108,6 @@ def reachable_rings(observed, min_fraction: float = 0.5, chunk: int = 65536) -> 
     arc only is mostly out of reach too; both are left to :func:`fallback_fill`'s tail."""
     union = None
     for a in range(0, len(observed), chunk):
-        u = np.asarray(observed[a:a + chunk]).any(axis=0)
+        u = read_rows(observed, a, a + chunk, bool).any(axis=0)
         union = u if union is None else union | u
     return union.mean(axis=1) >= min_fraction

@@ -25,7 +25,9 @@ Synthesis runs in this process.
 Large samples: each stage's per-texel tables and masks are gathered from the
 checkpoints into .npy memory maps in the work folder, and synthesis keeps its outputs
 there (resuming from them). ``--dictionary K`` writes K canonical NDFs with a per-texel
-index and rotation instead of one table per texel (7.9 GB of tables at 800² texels).
+index and rotation instead of one table per texel (7.9 GB of tables at 800² texels); above
+:data:`DENSE_LIMIT` texels that is the default (:func:`output_atoms`), ``--dense`` keeps
+one table per texel.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ from microfacet.capture import Manifest
 from microfacet.files import write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import FIT_FLAGS, Material, observed_fraction
+from microfacet.streaming import release
 
 from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 (fit_material's errors)
 from .eta_pool import pool_over_materials
@@ -52,6 +55,15 @@ from .samples import extract_samples, merge_exclusions, summarize_exclusions
 #: The documented fallback in unobserved bins (docs/fitting.md, "The shape prior").
 FALLBACK = ("unobserved bins hold the per-texel fitted sum of sheared anisotropic GGX "
             "lobes (fitter.partial, docs/method.md §5 prior), normalised with the observed bins")
+
+#: Above this many texels ``fit`` writes the dictionary output unless told otherwise
+#: (docs/material-folder.md): a dense material holds one 12 KB table per texel and, while
+#: it is saved, its two masks as float32 images of the same size, about 3 GB at 256²
+#: texels and 12 GB at 512², against 12 MB for 1024 canonical NDFs at any size.
+DENSE_LIMIT = 256 * 256
+#: Canonical NDFs of the default dictionary output (1 % relative error on the brushed
+#: metal of docs/benchmarks.md, "The dictionary").
+DEFAULT_ATOMS = 1024
 
 #: What a capture with one camera cannot determine (docs/method.md §4), said in the
 #: provenance and the round trip's report.
@@ -102,6 +114,7 @@ def _fit_chunk(c: ChunkJob) -> Path:
     samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
     fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
            else refit(samples, c.completed, c.grid, **c.options))
+    release(c.completed)       # in this process a view of synthesis's memory map: its pages go
     write_npz_atomic(c.checkpoint, **{k: getattr(fit, f"{k}_") for k in _ARRAYS},
                      exclusions=np.array(json.dumps(samples.exclusions)))
     return c.checkpoint
@@ -157,6 +170,7 @@ def _gather(stage, chunks, work, n):
                     out[k] = np.lib.format.open_memmap(work / f"{stage}.{k}.npy", mode="w+",
                                                        dtype=z[k].dtype, shape=(n,) + z[k].shape[1:])
                 out[k][c.texels] = z[k]
+                release(out[k][c.texels])     # written: out of the resident set
             for k in small:
                 small[k].append(z[k])
             hist.append(z["history"])
@@ -214,6 +228,30 @@ def _dictionary_material(grid, res, maps, w, h, atoms, provenance=None, progress
         grid=grid, ndf=canonical, ndf_index=index.reshape(h, w), rotation=rotation.reshape(h, w),
         **maps, coverage=observed_fraction(res["observed"]).reshape(h, w),
         provenance={**(provenance or {}), "dictionary": {"atoms": len(canonical), "relative_error": err}})
+
+
+def output_atoms(texels: int, dictionary: int | None = None) -> int:
+    """Canonical NDFs that :func:`fit_capture` writes for ``texels`` texels (0: dense, one
+    table per texel).
+
+    Parameters
+    ----------
+    texels : int
+        Texels of the sample.
+    dictionary : int, optional
+        The caller's choice: K > 0 canonical NDFs, or 0 for the dense output. None: the
+        dense output up to :data:`DENSE_LIMIT` texels, :data:`DEFAULT_ATOMS` canonical
+        NDFs above.
+
+    Returns
+    -------
+    int
+    """
+    if dictionary is not None:
+        if dictionary < 0:
+            raise ValueError(f"dictionary must be ≥ 0 (0: dense output), got {dictionary}")
+        return int(dictionary)
+    return DEFAULT_ATOMS if texels > DENSE_LIMIT else 0
 
 
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 30, tol: float = 1e-4,
@@ -276,7 +314,9 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         workers see. Not with ``jobs`` > 1.
     dictionary : int, optional
         Write that many canonical NDFs with a per-texel index and rotation instead of one
-        table per texel (:func:`_dictionary_material`).
+        table per texel (:func:`_dictionary_material`); 0: one table per texel whatever the
+        size. Default (None): :func:`output_atoms`, the dictionary of
+        :data:`DEFAULT_ATOMS` above :data:`DENSE_LIMIT` texels.
     progress : bool
         Show progress bars.
 
@@ -349,8 +389,9 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         "cameras": manifest.n_cameras,
         "undetermined": [] if manifest.n_cameras > 1 else [ONE_VIEW],
         "exclusions": summarize_exclusions(exclusions)}
-    if dictionary:
-        mat = _dictionary_material(grid, res, maps, w, h, dictionary, provenance, progress)
+    atoms = output_atoms(n, dictionary)
+    if atoms:
+        mat = _dictionary_material(grid, res, maps, w, h, atoms, provenance, progress)
     else:
         mat = _material(grid, res, maps, w, h, synthesized, provenance)
     mat.save(out)

@@ -32,7 +32,9 @@ rotation) and the rotations evaluated.
 
 Memory. Inputs may be np.memmap (T × 3072 float32 = 7.9 GB at 800²): they are read in
 chunks of ``chunk`` texels, never copied whole; with ``workdir`` the outputs are .npy
-memory maps there and the run resumes from the last finished chunk.
+memory maps there and the run resumes from the last finished chunk. Each chunk's pages of
+the maps, read or written, leave the resident set once it is done
+(:mod:`microfacet.streaming`), so the peak memory does not grow with the maps.
 """
 from __future__ import annotations
 

@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from microfacet.files import write_atomic, write_npz_atomic
 from microfacet.grid import NDFGrid
+from microfacet.streaming import read_rows, release
 
 from .synthesis_grow import (SynthesisParams, blend, count_evaluations, finish_texels, grow,
                              min_overlap_bins)
@@ -64,7 +65,7 @@ def _descriptors_all(grid, tables, observed, params, progress):
     desc = np.empty((n, 32), np.float32)
     for a, b in tqdm(chunk_ranges(n, params.chunk), desc="descriptors", disable=not progress,
                      leave=False):
-        g, _ = shape_features(tables[a:b], observed[a:b])
+        g, _ = shape_features(read_rows(tables, a, b, np.float32), read_rows(observed, a, b, bool))
         desc[a:b] = ndf_descriptors(grid, g)
     return desc
 
@@ -133,6 +134,8 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
     n = len(tables)
     n_phi = grid.n_phi
     fp = _state_fingerprint(tables, observed, params, n_clusters, seed)
+    release(tables)                            # the pages around the probed rows
+    release(observed)
     state_path = Path(workdir) / "synthesis_state.json" if workdir is not None else None
     reps_path = Path(workdir) / "synthesis_reps.npz" if workdir is not None else None
     state = {}
@@ -159,6 +162,8 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
         rep_known = np.empty((len(rep_idx),) + grid.shape, bool)
         rep_tables[order] = np.asarray(tables[rep_idx[order]], np.float32)
         rep_known[order] = np.asarray(observed[rep_idx[order]], bool)
+        release(tables)                        # the pages around the rows just gathered
+        release(observed)
         rep_conf = np.ones(len(rep_idx))
         grow(grid, rep_tables, rep_known, rep_conf, reach, params, stats, progress,
              desc="representatives")
@@ -187,8 +192,8 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
     for ci in tqdm(range(start, len(chunks)), desc="synthesis", disable=not progress,
                    initial=start, total=len(chunks)):
         a, b = chunks[ci]
-        work = np.asarray(tables[a:b], dtype=np.float32).copy()
-        known = np.asarray(observed[a:b], dtype=bool).copy()
+        work = read_rows(tables, a, b, np.float32, copy=True)
+        known = read_rows(observed, a, b, bool, copy=True)
         g, c = shape_features(work, known)
         ts = TargetSpectra(g[:, reach], known[:, reach])
         own = slot[labels[a:b]]
@@ -233,4 +238,6 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
                 arr.flush()
             state["chunks_done"] = ci + 1
             _save_state(state_path, state)
+        for arr in (out_tables, out_synth):
+            release(arr[a:b])                  # written: out of the resident set
     stats["time_texels_s"] = time.perf_counter() - t

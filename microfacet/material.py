@@ -33,6 +33,7 @@ from .errors import FormatError
 from .exr import read_channel, read_channels, read_exr, write_exr
 from .files import read_format_json, replace_folder
 from .grid import NDFGrid
+from .streaming import read_rows
 
 FORMAT_NAME = "tabulated-microfacet-material"
 FORMAT_VERSION = 1
@@ -84,7 +85,7 @@ def observed_fraction(observed, chunk: int = 8192) -> np.ndarray:
     (a memory map too: read ``chunk`` tables at a time)."""
     out = np.zeros(len(observed))
     for a in range(0, len(observed), chunk):
-        part = np.asarray(observed[a:a + chunk])
+        part = read_rows(observed, a, a + chunk)
         out[a:a + len(part)] = part.reshape(len(part), -1).mean(1)
     return out
 

@@ -159,6 +159,31 @@ def test_fit_writes_a_dictionary_of_canonical_ndfs(capture, tmp_path, capsys):
     np.testing.assert_array_equal(comp.ks, dense.ks)
 
 
+def test_the_dictionary_is_the_default_above_the_dense_limit(capture, tmp_path, capsys, monkeypatch):
+    """Above pipeline.DENSE_LIMIT texels fit writes DEFAULT_ATOMS canonical NDFs unless
+    told --dense (one table per texel) or --dictionary K; at or below it, the dense output.
+    The limits are lowered here so that the 4 × 3 capture is "large"."""
+    assert pipeline.output_atoms(pipeline.DENSE_LIMIT) == 0
+    assert pipeline.output_atoms(pipeline.DENSE_LIMIT + 1) == pipeline.DEFAULT_ATOMS
+    assert pipeline.output_atoms(10**6, 0) == 0 and pipeline.output_atoms(4, 7) == 7
+    folder, _ = capture
+    monkeypatch.setattr(pipeline, "DENSE_LIMIT", 11)
+    monkeypatch.setattr(pipeline, "DEFAULT_ATOMS", 2)
+    args = ["fit", str(folder), "--no-synthesis", "-o"]
+    code, stdout, _ = _run(args + [str(tmp_path / "auto")], capsys)
+    assert code == 0 and "dictionary: 2 canonical NDFs" in stdout
+    assert Material.load(tmp_path / "auto").n_ndfs == 2
+    code, stdout, _ = _run(args + [str(tmp_path / "dense"), "--dense"], capsys)
+    assert code == 0 and "canonical NDFs" not in stdout
+    dense = Material.load(tmp_path / "dense")
+    assert dense.n_ndfs == 12 and dense.observed is not None
+    code, _, err = _run(args + [str(tmp_path / "both"), "--dense", "--dictionary", "3"], capsys)
+    assert code == 2 and "--dense" in err and not (tmp_path / "both").exists()
+    monkeypatch.setattr(pipeline, "DENSE_LIMIT", 12)
+    assert _run(args + [str(tmp_path / "small")], capsys)[0] == 0
+    assert Material.load(tmp_path / "small").n_ndfs == 12
+
+
 def test_synthesis_hook_and_refit(capture, tmp_path, capsys, monkeypatch):
     """With a synthesis module, its completed tables are refitted (docs/method.md §5.5) and
     its masks and confidence are stored."""

@@ -23,6 +23,7 @@ from microfacet.capture import Manifest, Sample
 from microfacet.grid import NDFGrid
 from microfacet.material import Material
 from microfacet.reference import test_manifest
+from microfacet.streaming import release
 
 
 def _unit(v):
@@ -122,6 +123,9 @@ def partial_capture(material: Material, manifest: Manifest | None = None, *,
             out["truth"][a:b] = truth
         out["tables"][a:b] = np.where(mask, noisy, 0.0)
         out["observed"][a:b] = mask
+        for arr in out.values():               # memory maps: let the written pages go
+            if arr is not None:
+                release(arr[a:b])
     return PartialCapture(out["truth"], out["tables"], out["observed"], scale)
 
 
