@@ -104,6 +104,7 @@ HEADER = (f"{'texels':>10} {'timed':>7} {'lights':>6} {'iters':>5} {'texels/s':>
 
 
 def _row(r) -> str:
+    """One line of :data:`HEADER`; samples/s counts texel × image (one light, one image)."""
     return (f"{r['size']:>5}x{r['size']:<4} {r['timed']:>7} {r['lights']:>6} {r['iters']:>5} "
             f"{r['rate']:>9.1f} {r['samples_rate']:>10.0f} {r['eta_total_s']:>12.0f} {r['peak_mib']:>14.0f} "
             f"{r['rss_mib']:>11.0f}")
@@ -141,14 +142,15 @@ def compare_jobs(size, lights, chunk, jobs, lobes, ndf) -> None:
         capture = write_reference_capture(Path(tmp) / "capture", test_manifest(texels=(size, size),
                                           lights=lights), mat)
         print(f"(capture written in {time.perf_counter() - t0:.0f} s)")
-        print(f"{'jobs':>5} {'wall s':>8} {'texels/s':>9} {'speed-up':>8}")
+        print(f"{'jobs':>5} {'wall s':>8} {'texels/s':>9} {'samples/s':>10} {'speed-up':>8}")
         walls, mats = {}, {}
         for j in (1, jobs):
             t0 = time.perf_counter()
             mats[j] = fit_capture(capture, Path(tmp) / f"m{j}", chunk=chunk, lobes=lobes, jobs=j,
                                   synthesis=False, progress=False).material
             walls[j] = time.perf_counter() - t0
-            print(f"{j:>5} {walls[j]:>8.1f} {n / walls[j]:>9.1f} {walls[1] / walls[j]:>8.2f}", flush=True)
+            print(f"{j:>5} {walls[j]:>8.1f} {n / walls[j]:>9.1f} {n * lights[0] * lights[1] / walls[j]:>10.3g} "
+                  f"{walls[1] / walls[j]:>8.2f}", flush=True)
     same = all(np.array_equal(getattr(mats[1], k), getattr(mats[jobs], k)) for k in ("ndf", "ks", "eta", "albedo"))
     print(f"identical materials: {'yes' if same else 'NO'}; max RSS of one worker "
           f"{resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.0f} MiB, of this process "
