@@ -142,7 +142,10 @@ def run_chunks(client, chunks, bar, *, jobs: int | None = None) -> None:
     futures = [client.submit(_task, c, heap.is_kept(), retries=RETRIES, pure=False,
                              key=f"{c.stage}-{c.texels.start:09d}-{c.texels.stop:09d}-{run}") for c in chunks]
     try:
-        for done in as_completed(futures):
+        # on this client's loop: as_completed defaults to the process's default client,
+        # and a future's state awaited on another client's loop fails ("bound to a
+        # different event loop") where a process holds two clients (a test's and ours)
+        for done in as_completed(futures, loop=client.loop):
             done.result()
             bar.update()
     except KilledWorker as e:
