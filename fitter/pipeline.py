@@ -44,7 +44,7 @@ from microfacet.capture import Manifest
 from microfacet.files import write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import FIT_FLAGS, Material, observed_fraction
-from microfacet.streaming import release
+from microfacet.streaming import read_rows, release
 
 from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 (fit_material's errors)
 from .eta_pool import pool_over_materials
@@ -106,7 +106,7 @@ class ChunkJob:
     grid: NDFGrid
     options: dict                        # PartialNDFFit / refit keyword arguments
     strict: bool
-    completed: np.ndarray | None = None  # refit: the chunk's completed tables
+    completed: Path | None = None        # refit: synthesis's tables (.npy); the chunk reads its rows
 
 
 def _fit_chunk(c: ChunkJob) -> Path:
@@ -120,11 +120,33 @@ def _fit_chunk(c: ChunkJob) -> Path:
     samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
     with threadpool_limits(limits=1):
         fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
-               else refit(samples, c.completed, c.grid, **c.options))
-    release(c.completed)       # in this process a view of synthesis's memory map: its pages go
+               else refit(samples, _completed_rows(c), c.grid, **c.options))
     write_npz_atomic(c.checkpoint, **{k: getattr(fit, f"{k}_") for k in _ARRAYS},
                      exclusions=np.array(json.dumps(samples.exclusions)))
     return c.checkpoint
+
+
+def _completed_rows(c: ChunkJob) -> np.ndarray:
+    """The chunk's rows of synthesis's completed tables, read from the work folder (so a
+    refit task carries a path through the scheduler, not 50 MB of tables), as
+    (texels, n_theta, n_phi), a copy whose pages in the map are let go (:func:`read_rows`)."""
+    tables = np.load(c.completed, mmap_mode="r")
+    return read_rows(tables, c.texels.start, c.texels.stop, np.float32).reshape(-1, *c.grid.shape)
+
+
+def _tables_file(tables, path: Path, n: int, grid: NDFGrid) -> Path:
+    """The file of synthesis's completed ``tables`` that refit chunks read
+    (:func:`_completed_rows`): synthesis's own memory map at ``path``, flushed so that
+    every worker sees it, or else (tables in memory) written there first."""
+    path = path.absolute()
+    if isinstance(tables, np.memmap) and Path(tables.filename).resolve() == path.resolve():
+        tables.flush()
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npy")
+    np.save(tmp, np.asarray(tables, np.float32).reshape(n, grid.size))
+    os.replace(tmp, path)
+    return path
 
 
 def cpu_count() -> int:
@@ -150,7 +172,7 @@ def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict,
     capture, work = Path(capture).absolute(), Path(work).absolute()
     chunks = [ChunkJob(stage, capture, manifest, slice(a, min(a + chunk, n)),
                        work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, own(a, a + chunk), strict,
-                       None if completed is None else completed[a:a + chunk])
+                       completed)
               for a in range(0, n, chunk)]
     todo = [c for c in chunks if not c.checkpoint.is_file()]
     engine = engine or ChunkEngine(progress=progress)
@@ -380,11 +402,10 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
 
         result = synthesize(grid, first["tables"], first["observed"], progress=progress,
                             workdir=work / "synthesis")          # memory maps; resumable
-        completed = np.asarray(result.tables, np.float32).reshape(n, *grid.shape)
         synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
         confidence = result.confidence
         stats["synthesis"] = result.stats
-        res, _ = run("refit", completed)
+        res, _ = run("refit", _tables_file(result.tables, work / "synthesis" / "tables.npy", n, grid))
         stages += ["synthesis", "refit"]
     maps = _texel_maps(res, w, h, confidence)
     provenance = {
