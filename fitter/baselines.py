@@ -15,12 +15,11 @@ Every baseline has the dichromatic form of docs/method.md §2 with an analytic s
   projected area of docs/method.md §2). Its material folder renders with
   ``tabulated_microfacet``.
 
-Fitting is vectorised over texels: for a given θ the colours (a_d, k_s) are the
-closed-form solution of a 2 × 2 non-negative least-squares problem per channel
-(variable projection), θ is initialised by a coarse grid search and refined by a
-batched Levenberg–Marquardt with forward-difference Jacobians. The loss is the
-squared error of ρ·cos θ_i, i.e. of the image radiance up to the light's intensity
-and 1/r², so the baselines are fitted to what the comparisons measure.
+For a given θ the colours (a_d, k_s) are the closed-form solution of a 2 × 2 non-negative
+least-squares problem per channel (variable projection); θ starts from a coarse grid
+search and Levenberg–Marquardt (forward-difference Jacobians) refines it, batched over
+texels for Ward, compiled per texel for GGX (:mod:`fitter.baseline_kernels`). The loss is
+the squared error of ρ·cos θ_i, the image radiance up to the light's intensity and 1/r².
 
 Samples follow :class:`fitter.samples.TexelSamples`: ``wi`` (Q, N, 3) towards the
 lights, ``wo`` (N, 3) or per sample (Q, N, 3) towards the camera, ``rho`` (Q, N, 3), ``valid`` (Q, N), and
@@ -43,6 +42,10 @@ from . import baseline_kernels as kernels
 #: dense dielectrics.
 ALPHA_MIN, ALPHA_MAX = 0.01, 1.5
 GGX_ETA_RANGE = (ops.ETA_FIT_RANGE[0], 4.0)
+#: The GGX baseline's θ = (log α_u, log α_v, ψ, log(η − 1)) stays within these (ψ is taken
+#: mod π, not clipped), in the numpy and in the compiled fit.
+_GGX_LO = np.array([np.log(ALPHA_MIN), np.log(ALPHA_MIN), -np.inf, np.log(GGX_ETA_RANGE[0] - 1.0)])
+_GGX_HI = np.array([np.log(ALPHA_MAX), np.log(ALPHA_MAX), np.inf, np.log(GGX_ETA_RANGE[1] - 1.0)])
 
 
 def _unit(v):
@@ -369,10 +372,7 @@ class AnisotropicGGX(AnalyticBaseline):
         return np.concatenate([g, np.full((len(g), 1), np.log(0.5))], axis=1)
 
     def _clip(self, theta):
-        theta = theta.copy()
-        theta[:, :2] = np.clip(theta[:, :2], np.log(ALPHA_MIN), np.log(ALPHA_MAX))
-        theta[:, 3] = np.clip(theta[:, 3], np.log(GGX_ETA_RANGE[0] - 1.0), np.log(GGX_ETA_RANGE[1] - 1.0))
-        return theta
+        return np.clip(theta, _GGX_LO, _GGX_HI)
 
     def _decode(self, theta):
         theta = _wrap_angle(self._clip(theta), 2)
@@ -389,11 +389,9 @@ class AnisotropicGGX(AnalyticBaseline):
         p = self._decode(cands)
         gwi, gwo, grho, gw2 = _per_sample(*self._take(wi, wo, rho, w2, self.grid_samples))
         theta = cands[kernels.ggx_grid_search(gwi, gwo, grho, gw2, p["alpha_u"], p["alpha_v"], p["angle"], p["eta"])]
-        lo = np.log([ALPHA_MIN, ALPHA_MIN, np.nan, GGX_ETA_RANGE[0] - 1.0])
-        hi = np.log([ALPHA_MAX, ALPHA_MAX, np.nan, GGX_ETA_RANGE[1] - 1.0])
-        lo[2], hi[2] = -np.inf, np.inf                  # ψ is taken mod π, not clipped
         return kernels.ggx_levenberg_marquardt(*_per_sample(*self._take(wi, wo, rho, w2, self.lm_samples)),
-                                               np.ascontiguousarray(theta), lo, hi, self.max_iter, self.tol)
+                                               np.ascontiguousarray(theta), _GGX_LO, _GGX_HI, self.max_iter,
+                                               self.tol)
 
     def to_material(self, height: int, width: int, grid: NDFGrid = DEFAULT_GRID,
                     log_step: float = 0.02) -> Material:

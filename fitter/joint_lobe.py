@@ -25,6 +25,7 @@ from microfacet.grid import NDFGrid, rotate_z
 from .baselines import GGX_ETA_RANGE, AnisotropicGGX
 from .samples import TexelSamples
 
+
 def fit_joint_lobe(samples: TexelSamples, valid) -> AnisotropicGGX:
     """The joint GGX fit of each texel of ``samples`` to its ``valid`` (Q, N) samples."""
     return AnisotropicGGX().fit(replace(samples, valid=valid))

@@ -348,13 +348,11 @@ class PartialNDFFit:
         """The chunk's result: the last round's estimates, table or lobe (step 8)."""
         n, ok = c.ok.size, c.ok
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, r.start.eta[None])
-        # the joint fit would choose its own η: not with η fixed (pooled), nor from one view
-        joint = self.eta is None and s.camera is not None and len(np.unique(s.camera)) > 1
         model, tables, ks, eta, diffuse = (held_out_choice(
             self.grid, s, c, r, fres, lambda: self._tabulate(c, r.e, r.lobe, with_ratio=False)[:2],
-            lambda t: self._completed(c, t), joint)
+            lambda t: self._completed(c, t), eta_free=self.eta is None)
             if self.lobe_fallback else (np.full(n, TABLE, np.int8), r.tables, r.ks, r.start.eta, r.diffuse))
-        fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None])
+        fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None]) if (model == JOINT).any() else fres
         self.tables_[sel] = tables.reshape(n, *self.grid.shape)
         self.parametric_[sel], self.joint_[sel] = model != TABLE, model == JOINT
         self.observed_[sel] = (c.region & ok[:, None]).reshape(n, *self.grid.shape)
@@ -398,9 +396,8 @@ class PartialNDFFit:
 
     @staticmethod
     def _completed(c: _ChunkInputs, tables):
-        """``tables`` (N, size); after synthesis (refit), their unobserved bins from the
-        completed table, scaled to the re-fitted observed bins by least squares over the
-        observed region."""
+        """``tables`` (N, size); in the refit, their unobserved bins from the completed table,
+        scaled to the re-fitted observed bins by least squares over the observed region."""
         if c.base is None:
             return tables
         r, base = c.region, c.base

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from microfacet.capture import Manifest
-from microfacet.files import write_npz_atomic
+from microfacet.files import write_atomic, write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import FIT_FLAGS, Material, observed_fraction
 from microfacet.streaming import read_rows, release
@@ -143,10 +143,7 @@ def _tables_file(tables, path: Path, n: int, grid: NDFGrid) -> Path:
         tables.flush()
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npy")
-    np.save(tmp, np.asarray(tables, np.float32).reshape(n, grid.size))
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, lambda f: np.save(f, np.asarray(tables, np.float32).reshape(n, grid.size)))
 
 
 def cpu_count() -> int:

@@ -10,7 +10,7 @@ own samples decides, per texel: the ratio splatted from K − 1 folds predicts t
 fold, the lobe alone (ratio 1) predicts it too, and both errors are summed over the folds
 in image radiance (the sample's E error × F̂ n·i / (4 σ(i) σ(o))). A second
 parametric candidate is the texel's joint GGX fit (:mod:`fitter.joint_lobe`: a_d, k_s,
-α_u, α_v, ψ and η fitted together on the radiance), refitted without each fold. A texel
+α_u, α_v, ψ and η fitted together on the radiance), with several cameras and a free η. A texel
 whose table predicts worse than the better of the two on every fold takes it in its
 observed region (a candidate that wins some folds and loses others is a tie, and the
 table stays), with the flag ``parametric`` (:data:`microfacet.material.FIT_FLAGS`); its
@@ -40,9 +40,14 @@ def sample_folds(q: int, camera=None, k: int = K_FOLDS) -> np.ndarray:
     """The fold (Q,) of each of ``q`` samples: its camera (``camera`` (Q,), where there
     are several), else every ``k``-th light, interleaved so that every fold spans the
     whole gantry travel."""
-    if camera is not None and len(np.unique(camera)) > 1:
+    if several_cameras(camera):
         return np.asarray(camera)
     return np.arange(q) % k
+
+
+def several_cameras(camera) -> bool:
+    """Whether samples with cameras ``camera`` (Q,) (None: one camera) span several."""
+    return camera is not None and len(np.unique(camera)) > 1
 
 
 def lobe_ratio(valid, e, prior_s):
@@ -137,7 +142,7 @@ def with_joint(joint, model, completed, weights, tables, ks, eta, diffuse):
             np.where(joint, p["eta"], eta), np.where(j, p["albedo"] / np.pi, diffuse))
 
 
-def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed, joint: bool = True):
+def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed, eta_free: bool = True):
     """Step 8 of :class:`fitter.partial.PartialNDFFit`: each texel's candidate
     (:func:`choose_model`) and the chunk's tables (N, size), k_s (N, 3), η (N,) and a_d/π
     (N, 3) with it.
@@ -156,12 +161,13 @@ def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed, joint: bool 
         texel takes its lobe.
     completed : callable
         Tables (N, size) → the same with the unobserved bins the fit keeps there.
-    joint : bool
-        Whether the joint fit is a candidate (where its η is determined:
-        :func:`fitter.joint_lobe.eta_determined`).
+    eta_free : bool
+        Whether η is the texel's own (not fixed or pooled). The joint fit, which chooses
+        its own η, is a candidate only then and with several cameras (one view cannot fix
+        η), and only where its η is determined (:func:`fitter.joint_lobe.eta_determined`).
     """
     errors, fit = table_errors(grid, c, r, fresnel), None
-    if joint:
+    if eta_free and several_cameras(s.camera):
         fit = fit_joint_lobe(s, c.valid)
         joint_errors = np.where(eta_determined(fit), joint_fold_errors(s, c.valid, c.folds, fit), np.inf)
         errors = np.concatenate([errors, joint_errors[None]])
