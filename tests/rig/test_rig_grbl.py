@@ -78,7 +78,9 @@ def test_homing_answers_no_status_query_until_it_is_over():
     expected = (trapezoid_s(100, 500, 50) + 2 * trapezoid_s(1, 500, 50) + trapezoid_s(1, 25, 50)
                 + 1.0)
     assert expected > 15 and dt == pytest.approx(0.02 * expected, rel=0.25)
-    lines = got.decode().split("\r\n")
+    # up to the cycle's ok: a '?' written after it (the loop writes until it reads the ok)
+    # is answered after it, legitimately
+    lines = got[:got.index(b"ok\r\n") + 4].decode().split("\r\n")
     assert lines[-2] == "ok" and lines[-3].startswith("<Home|MPos:-1.000,")
     assert sum(ln.startswith("<") for ln in lines) == 1      # one report, after the cycle
     p.close()
