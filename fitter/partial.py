@@ -19,19 +19,19 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
 7. η: the largest η within ETA_TOLERANCE of the best misfit of the prior above the noise
    floor, searched over ops.ETA_FIT_RANGE = [1.2, 20] (:mod:`fitter.eta_search`); or one
    η per material, pooled by the pipeline (:mod:`fitter.eta_pool`) and given here as ``eta``.
-
+   With several cameras and a free η, where the texel's joint fit (:mod:`fitter.joint_lobe`)
+   determines η, that η instead, from round 0 on (docs/fitting.md, "The shape prior").
 8. A texel whose lobe predicts its held-out samples better than its table takes the
    lobe (:mod:`fitter.validation`).
 
 The iteration runs in rounds: round 0 at η = ETA_START, then ``eta_rounds`` times an η
-search and the iteration at that η. A round starts from a :class:`_Start` and returns a
-:class:`_Round`; nothing else passes from one round to the next. With one fixed view, η
+search and the iteration at that η. A round starts from a :class:`~fitter.chunk_state.Start`
+and returns a :class:`~fitter.chunk_state.Round`. With one fixed view, η
 and a_d are identified only through the shape prior (docs/fitting.md). :func:`refit`
 takes σ and the unobserved bins from the tables that synthesis (§6) completed.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -41,6 +41,7 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from . import lobe_kernels
+from .chunk_state import ChunkInputs, Round, Start
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
 from .prior import LobeFit, bin_features, fit_prior, noise_misfit, signal_weight, slope_features
@@ -48,64 +49,11 @@ from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
 from .splat import FILL_RASTER, Splat, disk_stencil, observed_region, splat_and_fill
-from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
+from .joint_lobe import eta_determined, fit_joint_lobe
+from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds, several_cameras
 
 #: η held during round 0 (a common dielectric).
 ETA_START = 1.5
-
-
-@dataclass(frozen=True)
-class _ChunkInputs:
-    """What the fit of a chunk of texels reads and no iteration changes: the samples,
-    their geometry and splatting stencils, the σ lookup, the observed region."""
-
-    rho: np.ndarray         # (Q, N, 3)
-    valid: np.ndarray       # (Q, N)
-    cos_d: np.ndarray       # (Q, N)
-    cos_i: np.ndarray       # (Q, N) n·i, the radiance weight of a sample
-    feats_t: np.ndarray     # (N, Q, 6)
-    feats_q: np.ndarray     # (Q, N, 6)
-    cos4: np.ndarray        # (Q, N)
-    splat: Splat            # bilinear, into the NDF grid
-    sigma: SigmaLookup
-    region: np.ndarray      # (N, size) bool
-    sampled: np.ndarray     # (N, size) bool
-    splat_disk: Splat       # into the FILL_RASTER raster over the projected disk
-    ok: np.ndarray          # (N,) texels with enough samples
-    base: np.ndarray | None  # (N, size) completed tables (refit), normalised
-    folds: np.ndarray       # (Q,) the cross-validation fold of each sample (fitter.validation)
-
-
-@dataclass(frozen=True)
-class _Start:
-    """What a round starts from: the η and the per-texel choices it holds fixed, a_d/π,
-    and the tables and lobes of the iteration before it."""
-
-    eta: np.ndarray                 # (N,) held during the round
-    counts: np.ndarray | None       # (N,) lobes per texel once chosen (lobes="auto"), else None
-    ggx: np.ndarray                 # (N, 3) a_d/π of the GGX fit, NaN where not fitted
-    hold: np.ndarray                # (N,) bool: a_d held at the GGX albedo (hold_broad)
-    diffuse: np.ndarray             # (N, 3) a_d/π
-    tables: np.ndarray | None       # (N, size) σ's tables; None: σ = 1 (docs/method.md §5.4)
-    lobe: LobeFit | None            # warm start of the prior; None: cold start
-    previous: np.ndarray | None     # (N, size) D of the iteration before; None in round 0
-
-
-@dataclass(frozen=True)
-class _Round:
-    """What a round's last iteration leaves to the next round's start and η search, and
-    the last round to the result."""
-
-    start: _Start           # what the round held (η, lobe counts, held albedo)
-    tables: np.ndarray      # (N, size) D
-    diffuse: np.ndarray     # (N, 3) a_d/π
-    ks: np.ndarray          # (N, 3)
-    lobe: LobeFit           # the prior
-    sigma: tuple            # σ(i) (Q, N), σ(o) (1, N) or (Q, N) of the iteration
-    p: np.ndarray           # (Q, N) P = k_s F̂ D at the samples
-    e: np.ndarray           # (Q, N) E = P / F̂ = k_s D at the samples
-    prior_s: np.ndarray     # (Q, N) the prior's E at the samples
-    changes: np.ndarray     # mean relative change of the tables, per iteration
 
 
 class PartialNDFFit:
@@ -262,7 +210,7 @@ class PartialNDFFit:
         self.phase_histories_.append([r.changes for r in rounds])
         return np.concatenate([r.changes for r in rounds])
 
-    def _prepare(self, s: TexelSamples, base_tables) -> _ChunkInputs:
+    def _prepare(self, s: TexelSamples, base_tables) -> ChunkInputs:
         """The chunk's inputs; a sample counts where it and its half vector lie above the
         surface."""
         g = self.grid
@@ -274,7 +222,7 @@ class PartialNDFFit:
         feats, cos4 = slope_features(h)
         idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
         splat = Splat((idx, w), g.size)
-        return _ChunkInputs(
+        return ChunkInputs(
             rho=s.rho.astype(np.float64), valid=valid, cos_d=cos_d, cos_i=np.maximum(wi[..., 2], 0.0),
             feats_t=np.ascontiguousarray(feats.transpose(1, 0, 2)), feats_q=feats, cos4=cos4,
             splat=splat, sigma=SigmaLookup(g, wi, wo),
@@ -283,9 +231,10 @@ class PartialNDFFit:
             splat_disk=Splat(disk_stencil(h, FILL_RASTER), FILL_RASTER ** 2),
             ok=valid.sum(0) >= self.min_samples,
             base=None if base_tables is None else self._normalised(base_tables, s.n_texels),
-            folds=sample_folds(valid.shape[0], s.camera))
+            folds=sample_folds(valid.shape[0], s.camera),
+            joint=fit_joint_lobe(s, valid) if self.eta is None and several_cameras(s.camera) else None)
 
-    def _first_start(self, s: TexelSamples, c: _ChunkInputs, fixed_eta) -> _Start:
+    def _first_start(self, s: TexelSamples, c: ChunkInputs, fixed_eta) -> Start:
         """Round 0: η = ETA_START (or the fixed one), σ from ``init`` or the completed
         tables (else σ = 1), the first a_d."""
         n, g = c.ok.size, self.grid
@@ -294,10 +243,10 @@ class PartialNDFFit:
                                        use_ggx=self.diffuse_start == "ggx")
         tables = c.base if self.init is None else np.broadcast_to(
             g.normalise(np.asarray(self.init, np.float64).reshape(-1, g.size)), (n, g.size))
-        eta = np.full(n, ETA_START) if fixed_eta is None else np.array(fixed_eta, np.float64)
-        return _Start(eta, None, ggx, np.zeros(n, bool), diffuse, tables, None, None)
+        eta = _measured_eta(c, np.full(n, ETA_START)) if fixed_eta is None else np.array(fixed_eta, np.float64)
+        return Start(eta, None, ggx, np.zeros(n, bool), diffuse, tables, None, None)
 
-    def _next_start(self, s: TexelSamples, c: _ChunkInputs, r: _Round, first: bool) -> _Start:
+    def _next_start(self, s: TexelSamples, c: ChunkInputs, r: Round, first: bool) -> Start:
         """The round after ``r``: η searched (on a coarse grid after round 0, ``first``)
         with ``r``'s P and E. After round 0 the lobe count is chosen (at η = ETA_START)
         and held, and with ``diffuse`` "prior" single-lobe texels restart from the GGX
@@ -315,9 +264,10 @@ class PartialNDFFit:
         floor = noise_misfit(r.e, r.prior_s, signal_weight(c.valid, r.e))
         eta = search_eta(lambda e: self._prior(c, e, r.lobe, counts, search=True).residual,
                          c.cos_d, p, r.start.eta, floor, self.n_eta, self.eta_tolerance, coarse=first)
-        return _Start(eta, counts, ggx, hold, diffuse, r.tables, r.lobe, r.tables)
+        eta = _measured_eta(c, eta)
+        return Start(eta, counts, ggx, hold, diffuse, r.tables, r.lobe, r.tables)
 
-    def _round(self, c: _ChunkInputs, start: _Start) -> _Round:
+    def _round(self, c: ChunkInputs, start: Start) -> Round:
         """The σ/D fixed-point iteration at ``start.eta``, from ``start``."""
         q, n = c.valid.shape
         tables, lobe, diffuse, previous = start.tables, start.lobe, start.diffuse, start.previous
@@ -342,15 +292,15 @@ class PartialNDFFit:
                                    prior_diffuse(c.rho, c.valid, spec_y, chroma, self.dim_fraction))
             if changes and changes[-1] < self.tol:
                 break
-        return _Round(start, tables, diffuse, ks, lobe, sigma, p, e, prior_s, np.array(changes))
+        return Round(start, tables, diffuse, ks, lobe, sigma, p, e, prior_s, np.array(changes))
 
-    def _store(self, sel, s: TexelSamples, c: _ChunkInputs, r: _Round):
+    def _store(self, sel, s: TexelSamples, c: ChunkInputs, r: Round):
         """The chunk's result: the last round's estimates, table or lobe (step 8)."""
         n, ok = c.ok.size, c.ok
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, r.start.eta[None])
         model, tables, ks, eta, diffuse = (held_out_choice(
             self.grid, s, c, r, fres, lambda: self._tabulate(c, r.e, r.lobe, with_ratio=False)[:2],
-            lambda t: self._completed(c, t), eta_free=self.eta is None)
+            lambda t: self._completed(c, t))
             if self.lobe_fallback else (np.full(n, TABLE, np.int8), r.tables, r.ks, r.start.eta, r.diffuse))
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None]) if (model == JOINT).any() else fres
         self.tables_[sel] = tables.reshape(n, *self.grid.shape)
@@ -386,7 +336,7 @@ class PartialNDFFit:
         from microfacet.analytic import make_ndf
         return self.grid.tabulate(make_ndf("ggx", 0.3)).ravel()
 
-    def _prior(self, c: _ChunkInputs, e, warm=None, counts=None, search=False) -> LobeFit:
+    def _prior(self, c: ChunkInputs, e, warm=None, counts=None, search=False) -> LobeFit:
         """The shape prior for estimates ``e`` = k_s D at the samples: fitted lobes
         (warm-started from ``warm``; ``counts`` per texel once chosen) with their misfit
         (:func:`fitter.prior.lobe_misfit`); in :func:`refit` too."""
@@ -395,7 +345,7 @@ class PartialNDFFit:
                          sweeps, warm, counts)
 
     @staticmethod
-    def _completed(c: _ChunkInputs, tables):
+    def _completed(c: ChunkInputs, tables):
         """``tables`` (N, size); in the refit, their unobserved bins from the completed table,
         scaled to the re-fitted observed bins by least squares over the observed region."""
         if c.base is None:
@@ -405,7 +355,7 @@ class PartialNDFFit:
             np.sum(np.where(r, base * base, 0.0), 1), 1e-300)
         return np.where(r, tables, scale[:, None] * base)
 
-    def _tabulate(self, c: _ChunkInputs, e, lobe: LobeFit, with_ratio: bool = True):
+    def _tabulate(self, c: ChunkInputs, e, lobe: LobeFit, with_ratio: bool = True):
         """Table of k_s D: prior × push-pulled ratio (1 without ``with_ratio``) in the observed
         region, the prior (:func:`refit`: the completed table) outside; k_s, D (§5.6)."""
         g = self.grid
@@ -421,7 +371,15 @@ class PartialNDFFit:
         return tables, ks_y, prior_s
 
 
-def _specular(c: _ChunkInputs, diffuse, sig_i, sig_o):
+def _measured_eta(c: ChunkInputs, eta):
+    """``eta`` (N,), with the joint fit's η where the data determine it (several cameras,
+    :func:`fitter.joint_lobe.eta_determined`)."""
+    if c.joint is None:
+        return eta
+    return np.where(eta_determined(c.joint), c.joint.params_["eta"], eta)
+
+
+def _specular(c: ChunkInputs, diffuse, sig_i, sig_o):
     """ρ_s (Q, N, 3), its luminance Y and P = 4 Y σ(i) σ(o) = k_s F̂ D at the samples
     (docs/method.md §5.3-5.4)."""
     spec, y = specular_part(c.rho, c.valid, diffuse)

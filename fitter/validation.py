@@ -28,7 +28,7 @@ import numpy as np
 
 from microfacet import ops
 
-from .joint_lobe import eta_determined, fit_joint_lobe, joint_fold_errors, joint_tables
+from .joint_lobe import eta_determined, joint_fold_errors, joint_tables
 from .prior import signal_weight
 from .splat import splat_and_fill
 
@@ -142,7 +142,7 @@ def with_joint(joint, model, completed, weights, tables, ks, eta, diffuse):
             np.where(joint, p["eta"], eta), np.where(j, p["albedo"] / np.pi, diffuse))
 
 
-def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed, eta_free: bool = True):
+def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
     """Step 8 of :class:`fitter.partial.PartialNDFFit`: each texel's candidate
     (:func:`choose_model`) and the chunk's tables (N, size), k_s (N, 3), η (N,) and a_d/π
     (N, 3) with it.
@@ -161,14 +161,13 @@ def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed, eta_free: bo
         texel takes its lobe.
     completed : callable
         Tables (N, size) → the same with the unobserved bins the fit keeps there.
-    eta_free : bool
-        Whether η is the texel's own (not fixed or pooled). The joint fit, which chooses
-        its own η, is a candidate only then and with several cameras (one view cannot fix
-        η), and only where its η is determined (:func:`fitter.joint_lobe.eta_determined`).
+
+    The joint fit ``c.joint``, which chooses its own η, is a candidate where the chunk has
+    one (a free η, several cameras: one view cannot fix η) and only where its η is
+    determined (:func:`fitter.joint_lobe.eta_determined`).
     """
-    errors, fit = table_errors(grid, c, r, fresnel), None
-    if eta_free and several_cameras(s.camera):
-        fit = fit_joint_lobe(s, c.valid)
+    errors, fit = table_errors(grid, c, r, fresnel), c.joint
+    if fit is not None:
         joint_errors = np.where(eta_determined(fit), joint_fold_errors(s, c.valid, c.folds, fit), np.inf)
         errors = np.concatenate([errors, joint_errors[None]])
     model = np.where(c.ok, choose_model(errors), TABLE).astype(np.int8)

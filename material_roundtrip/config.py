@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from fitter.baselines import BASELINES
+from fitter.baseline_capture import BASELINES
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 DEFAULT_GT = SCENES / "default_gt.json"

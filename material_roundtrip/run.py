@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fitter.baselines import AnisotropicGGX, fit_baselines_to_capture, ward_maps
+from fitter.baseline_capture import fit_baselines_to_capture, ward_maps
+from fitter.baselines import AnisotropicGGX
 from microfacet.capture import Manifest
 from microfacet.exr import write_exr
 from microfacet.material import Material

@@ -8,7 +8,8 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from fitter.baselines import AnisotropicGGX, AnisotropicWard, IsotropicWard, fit_baselines, ward_lobe
+from fitter.baseline_capture import fit_baselines
+from fitter.baselines import AnisotropicGGX, AnisotropicWard, IsotropicWard, ward_lobe
 from microfacet.ward_maps import WardMaps
 from material_roundtrip.metrics import psnr
 from fitter.samples import reference_samples

@@ -122,3 +122,16 @@ def test_two_views_of_a_ggx_texel_take_its_joint_fit(tmp_path):
     fixed = PartialNDFFit(lobes=1, eta=1.5).fit(s)          # a pooled η: no joint candidate
     assert not fixed.joint_.any()
     assert FIT_FLAGS["joint_lobe"] == 128
+
+
+def test_two_views_give_the_table_the_measured_eta(tmp_path):
+    """With two cameras and a free η, the table is fitted at the joint fit's η where the data
+    determine it (fitter.partial._measured_eta), not at the per-texel rule's. On a
+    Beckmann NDF (outside the shape prior's GGX family) the rule drifts to the largest η its
+    flat misfit allows (about 2.1 here); the measured η is within 12 % of the truth, 1.6."""
+    mat = tabulate_material("beckmann", 0.2, 0.35, rotation_deg=30.0, eta=1.6, ks=0.4, albedo=ALBEDO,
+                            texels=(3, 3))
+    s = _two_view_samples(tmp_path, mat, (12, 12))
+    fit = PartialNDFFit(lobes=1, lobe_fallback=False).fit(s)
+    assert not fit.parametric_.any()
+    assert np.allclose(fit.eta_, 1.6, rtol=0.12)

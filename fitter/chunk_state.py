@@ -1,0 +1,69 @@
+"""What the per-texel fit of a chunk (:class:`fitter.partial.PartialNDFFit`) passes
+between its steps: the inputs no iteration changes (:class:`ChunkInputs`), what a round
+starts from (:class:`Start`) and what it leaves (:class:`Round`). Nothing else passes
+from one round to the next."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .baselines import AnisotropicGGX
+from .prior import LobeFit
+from .sigma import SigmaLookup
+from .splat import Splat
+
+
+@dataclass(frozen=True)
+class ChunkInputs:
+    """What the fit of a chunk of texels reads and no iteration changes: the samples,
+    their geometry and splatting stencils, the σ lookup, the observed region."""
+
+    rho: np.ndarray         # (Q, N, 3)
+    valid: np.ndarray       # (Q, N)
+    cos_d: np.ndarray       # (Q, N)
+    cos_i: np.ndarray       # (Q, N) n·i, the radiance weight of a sample
+    feats_t: np.ndarray     # (N, Q, 6)
+    feats_q: np.ndarray     # (Q, N, 6)
+    cos4: np.ndarray        # (Q, N)
+    splat: Splat            # bilinear, into the NDF grid
+    sigma: SigmaLookup
+    region: np.ndarray      # (N, size) bool
+    sampled: np.ndarray     # (N, size) bool
+    splat_disk: Splat       # into the FILL_RASTER raster over the projected disk
+    ok: np.ndarray          # (N,) texels with enough samples
+    base: np.ndarray | None  # (N, size) completed tables (refit), normalised
+    folds: np.ndarray       # (Q,) the cross-validation fold of each sample (fitter.validation)
+    joint: AnisotropicGGX | None  # the joint fit (fitter.joint_lobe): free η, several cameras
+
+
+@dataclass(frozen=True)
+class Start:
+    """What a round starts from: the η and the per-texel choices it holds fixed, a_d/π,
+    and the tables and lobes of the iteration before it."""
+
+    eta: np.ndarray                 # (N,) held during the round
+    counts: np.ndarray | None       # (N,) lobes per texel once chosen (lobes="auto"), else None
+    ggx: np.ndarray                 # (N, 3) a_d/π of the GGX fit, NaN where not fitted
+    hold: np.ndarray                # (N,) bool: a_d held at the GGX albedo (hold_broad)
+    diffuse: np.ndarray             # (N, 3) a_d/π
+    tables: np.ndarray | None       # (N, size) σ's tables; None: σ = 1 (docs/method.md §5.4)
+    lobe: LobeFit | None            # warm start of the prior; None: cold start
+    previous: np.ndarray | None     # (N, size) D of the iteration before; None in round 0
+
+
+@dataclass(frozen=True)
+class Round:
+    """What a round's last iteration leaves to the next round's start and η search, and
+    the last round to the result."""
+
+    start: Start           # what the round held (η, lobe counts, held albedo)
+    tables: np.ndarray      # (N, size) D
+    diffuse: np.ndarray     # (N, 3) a_d/π
+    ks: np.ndarray          # (N, 3)
+    lobe: LobeFit           # the prior
+    sigma: tuple            # σ(i) (Q, N), σ(o) (1, N) or (Q, N) of the iteration
+    p: np.ndarray           # (Q, N) P = k_s F̂ D at the samples
+    e: np.ndarray           # (Q, N) E = P / F̂ = k_s D at the samples
+    prior_s: np.ndarray     # (Q, N) the prior's E at the samples
+    changes: np.ndarray     # mean relative change of the tables, per iteration
