@@ -14,7 +14,11 @@ memory between successive sizes (log t₂/t₁ / log N₂/N₁; N log N doubling
 ≈ 1.0–1.1).
 
     .venv/bin/python benchmarks/bench_synthesis.py 128 256 512 800 [--workdir DIR]
-                                                   [--dictionary K]
+                                                   [--dictionary K] [--jobs N]
+
+``--jobs N`` (N > 1) runs the per-texel stage on a local Dask cluster of N single-threaded
+workers (:mod:`fitter.synthesis_texels`, as ``fit -j N`` does); the peak memory is then
+this process's, the workers' not counted.
 
 ``--dictionary K`` also compresses each completed result into K canonical NDFs
 (:func:`fitter.dictionary.to_dictionary`, what ``fit-material fit --dictionary K`` writes)
@@ -76,7 +80,7 @@ def _rows(a, idx, step: int = 256):
     return np.concatenate(parts)
 
 
-def run_one(width: int, folder: Path, atoms: int = 0) -> dict:
+def run_one(width: int, folder: Path, atoms: int = 0, jobs: int = 1) -> dict:
     import numpy as np
 
     from synthesis_testdata import default_manifest, partial_capture, relative_l2
@@ -105,7 +109,9 @@ def run_one(width: int, folder: Path, atoms: int = 0) -> dict:
     tables = np.load(folder / "tables.npy", mmap_mode="r")
     observed = np.load(folder / "observed.npy", mmap_mode="r")
     t1 = time.perf_counter()
-    res = synthesize(G, tables, observed, progress=False, workdir=folder / "work")
+    from fitter.engine import ChunkEngine
+    with ChunkEngine(jobs, progress=False) as engine:
+        res = synthesize(G, tables, observed, progress=False, workdir=folder / "work", engine=engine)
     wall = time.perf_counter() - t1
     # error on a sample of texels (the truth is regenerated for those only)
     idx = np.sort(np.random.default_rng(0).choice(n, min(n, 4096), replace=False))
@@ -152,17 +158,20 @@ def main():
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--dictionary", type=int, default=0, metavar="K",
                     help="also time the compression into K canonical NDFs")
+    ap.add_argument("--jobs", type=int, default=1, metavar="N",
+                    help="the per-texel stage on a local Dask cluster of N workers")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     base = Path(args.workdir or tempfile.mkdtemp(prefix="bench_synthesis_"))
     if args.child is not None:
-        print(json.dumps(run_one(args.child, base / f"w{args.child}", args.dictionary)))
+        print(json.dumps(run_one(args.child, base / f"w{args.child}", args.dictionary, args.jobs)))
         return
     rows = []
     try:
         for w in args.widths:
             p = subprocess.run([sys.executable, __file__, "--child", str(w), "--workdir", str(base),
-                                "--dictionary", str(args.dictionary)], capture_output=True, text=True)
+                                "--dictionary", str(args.dictionary), "--jobs", str(args.jobs)],
+                               capture_output=True, text=True)
             if p.returncode != 0:
                 print(p.stderr[-3000:], file=sys.stderr)
                 break

@@ -49,16 +49,24 @@ class SchedulerUnreachable(RuntimeError):
 _ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
 
 
-def _task(chunk, keep_heap: bool):
-    """A chunk's fit on a worker (:func:`fitter.pipeline._fit_chunk`): the checkpoint's
-    path. Set per task rather than per worker, so that it holds on any cluster's workers,
+def resolve(task: str):
+    """The function named ``task`` ("module:function"), imported in this process."""
+    import importlib
+
+    module, name = task.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _task(task: str, chunk, keep_heap: bool):
+    """The function named ``task`` (:func:`resolve`; ``fitter.pipeline:_fit_chunk``,
+    ``fitter.synthesis_texels:fill_chunk``) on ``chunk``, on a worker: the checkpoint's
+    path. By name, so that the worker runs its own import of it. Set per task rather than per worker, so that it holds on any cluster's workers,
     however they were started: freed memory kept as the client's process does
     (:mod:`fitter.heap`; idempotent). BLAS is single-threaded inside the chunk's fit
     (:func:`fitter.pipeline._fit_chunk`), as in the client's process."""
-    from .pipeline import _fit_chunk
     if keep_heap:
         heap.keep_freed_memory()
-    return _fit_chunk(chunk)
+    return resolve(task)(chunk)
 
 
 def make_client(jobs: int = 1, scheduler: str | None = None, *, timeout: str | None = None):
@@ -112,8 +120,10 @@ def close_client(client) -> None:
         cluster.close()
 
 
-def run_chunks(client, chunks, bar, *, jobs: int | None = None) -> None:
-    """Fit ``chunks`` (:class:`fitter.pipeline.ChunkJob`) on the workers of ``client``,
+def run_chunks(client, chunks, bar, task: str, *, jobs: int | None = None) -> None:
+    """Run the function named ``task`` on ``chunks`` (:class:`fitter.pipeline.ChunkJob`,
+    :class:`fitter.synthesis_texels.TexelChunk`: with ``stage``, ``texels`` and
+    ``checkpoint``) on the workers of ``client``,
     one task each, and advance ``bar`` as each checkpoint is written. On an error the
     tasks not finished are cancelled and the error is raised here.
 
@@ -121,10 +131,12 @@ def run_chunks(client, chunks, bar, *, jobs: int | None = None) -> None:
     ----------
     client : distributed.Client
         Of :func:`make_client`.
-    chunks : list of ChunkJob
+    chunks : list of ChunkJob or TexelChunk
         The chunks without a checkpoint.
     bar : tqdm.tqdm
         Progress over chunks.
+    task : str
+        "module:function" (:func:`resolve`) that does one chunk and writes its checkpoint.
     jobs : int, optional
         The local cluster's workers, for the message of :class:`WorkerDied`.
 
@@ -139,7 +151,7 @@ def run_chunks(client, chunks, bar, *, jobs: int | None = None) -> None:
     # a key per submission (the dashboard shows the stage and texel range): a rerun's chunk
     # is a new task even if the cluster still knows an old one of the same range
     run = uuid.uuid4().hex[:8]
-    futures = [client.submit(_task, c, heap.is_kept(), retries=RETRIES, pure=False,
+    futures = [client.submit(_task, task, c, heap.is_kept(), retries=RETRIES, pure=False,
                              key=f"{c.stage}-{c.texels.start:09d}-{c.texels.stop:09d}-{run}") for c in chunks]
     try:
         # on this client's loop: as_completed defaults to the process's default client,
@@ -197,14 +209,16 @@ class ChunkEngine:
             return 1
         return min(todo, sum(self.client.nthreads().values()) or 1) if self.scheduler else min(todo, self.jobs)
 
-    def run(self, chunks, bar, fit_one) -> None:
-        """Fit ``chunks``: with ``fit_one`` here, one after the other, or on Dask."""
+    def run(self, chunks, bar, task: str) -> None:
+        """Do ``chunks`` with the function named ``task`` ("module:function"): here, one
+        after the other, or on Dask."""
         if not self.uses_dask(len(chunks)):
+            fit_one = resolve(task)
             for c in chunks:
                 fit_one(c)
                 bar.update()
             return
-        run_chunks(self.client, chunks, bar, jobs=None if self.scheduler else self.jobs)
+        run_chunks(self.client, chunks, bar, task, jobs=None if self.scheduler else self.jobs)
 
     def close(self) -> None:
         """End the Dask client (and the local cluster) if one was made."""

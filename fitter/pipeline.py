@@ -20,7 +20,8 @@ options skips finished chunks. The work folder is removed after a successful run
 Parallel: ``--jobs N`` fits N chunks at once on a local Dask cluster of N single-threaded
 worker processes, and ``--scheduler ADDRESS`` sends the chunks to an existing Dask cluster
 (:mod:`fitter.engine`); the workers write the same checkpoints; memory grows with N.
-Synthesis runs in this process.
+Synthesis's per-texel stage runs on the same engine (:mod:`fitter.synthesis_texels`); its
+clustering and representatives run in this process.
 
 Large samples: each stage's per-texel tables and masks are gathered from the
 checkpoints into .npy memory maps in the work folder, and synthesis keeps its outputs
@@ -176,7 +177,7 @@ def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict,
     with tqdm(total=len(chunks), initial=len(chunks) - len(todo), unit="chunk", disable=not progress,
               desc=f"{stage} ({len(chunks)} chunks of ≤{chunk} texels, {max(1, engine.workers(len(todo)))} "
                    f"at a time)") as bar:
-        engine.run(todo, bar, _fit_chunk)    # this module's _fit_chunk when in this process
+        engine.run(todo, bar, "fitter.pipeline:_fit_chunk")
     return _gather(stage, chunks, work, n)
 
 
@@ -398,7 +399,7 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         from .synthesis import synthesize
 
         result = synthesize(grid, first["tables"], first["observed"], progress=progress,
-                            workdir=work / "synthesis")          # memory maps; resumable
+                            workdir=work / "synthesis", engine=engine)   # memory maps; resumable
         synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
         confidence = result.confidence
         stats["synthesis"] = result.stats

@@ -7,6 +7,7 @@ point, :func:`synthesize`; the pieces live in
   the confidence;
 - :mod:`fitter.synthesis_accel`: the accelerated mode (descriptors, clustering,
   representatives, resumable work-folder state);
+- :mod:`fitter.synthesis_texels`: its per-texel stage, chunk by chunk, here or on Dask;
 - :mod:`fitter.fallback`: the rings synthesis reaches and the fill of the others;
 - :mod:`fitter.dictionary`: the compact output (K canonical NDFs, per-texel index and
   rotation).
@@ -88,7 +89,7 @@ def _outputs(workdir, n, grid):
 
 def synthesize(grid: NDFGrid, tables, observed, *, method: str = "accelerated",
                min_overlap: float = 0.3, n_clusters: int | None = None,
-               progress: bool = True, seed: int = 0, workdir=None,
+               progress: bool = True, seed: int = 0, workdir=None, engine=None,
                **tuning) -> SynthesisResult:
     """Complete partial NDFs by example-based microfacet synthesis (docs/method.md §6).
 
@@ -116,6 +117,10 @@ def synthesize(grid: NDFGrid, tables, observed, *, method: str = "accelerated",
     workdir : path, optional
         Keep the outputs there as .npy memory maps, with the state that lets an
         interrupted run resume.
+    engine : fitter.engine.ChunkEngine, optional
+        Where the accelerated mode's per-texel chunks run: with one that uses Dask, a
+        ``workdir`` and memory-mapped inputs, on its workers
+        (:mod:`fitter.synthesis_texels`); else here. The result does not depend on it.
     **tuning
         Further :class:`SynthesisParams` fields.
 
@@ -164,7 +169,7 @@ def synthesize(grid: NDFGrid, tables, observed, *, method: str = "accelerated",
     else:
         n_clusters = default_clusters(n) if n_clusters is None else int(n_clusters)
         accelerated(grid, tables, observed, reach, params, stats, n_clusters, seed,
-                    progress, workdir, out_tables, out_synth, out_conf, out_complete)
+                    progress, workdir, out_tables, out_synth, out_conf, out_complete, engine)
         stats["time_total_s"] = time.perf_counter() - t0
     stats["complete_fraction"] = float(np.mean(out_complete))
     stats["confidence_mean"] = float(np.mean(out_conf))

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +32,9 @@ from microfacet.files import write_atomic, write_npz_atomic
 from microfacet.grid import NDFGrid
 from microfacet.streaming import read_rows, release
 
-from .synthesis_grow import (SynthesisParams, blend, count_evaluations, finish_texels, grow,
-                             min_overlap_bins)
-from .synthesis_match import (ExampleSpectra, TargetSpectra, Turnable, correlations_paired,
-                              integer_distances, refine_rotation, shape_features)
+from .synthesis_grow import SynthesisParams, count_evaluations, grow
+from .synthesis_match import shape_features
+from .synthesis_texels import OUTPUTS, Representatives, TexelChunk, fill_chunk
 
 
 # -- descriptors and clusters -----------------------------------------------------------------
@@ -123,12 +122,24 @@ def _save_state(path, state):
 
 
 # -- the accelerated search ---------------------------------------------------------------------
+def _texel_chunk(grid, params, reach, tables, observed, reps, reps_path, nn, desc, own, a, b, workdir):
+    """Step (3)'s job for texels a:b: their candidates (the nearest representatives, with
+    their own cluster's in the last place if it is not among them)."""
+    cand = nn.kneighbors(desc[a:b], return_distance=False)
+    has_own = (cand == own[:, None]).any(1)
+    cand[~has_own, -1] = own[~has_own]
+    checkpoint = None if workdir is None else Path(workdir).absolute() / f"texels_{a:09d}_{b:09d}.npz"
+    return TexelChunk("synthesis", slice(a, b), checkpoint, tables, observed, reps, cand, reach, params, grid)
+
+
 def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n_clusters,
-                seed, progress, workdir, out_tables, out_synth, out_conf, out_complete):
+                seed, progress, workdir, out_tables, out_synth, out_conf, out_complete, engine=None):
     """Steps (1)–(3) of the module docstring on ``tables``/``observed`` (T, nt, nφ), read
     ``params.chunk`` texels at a time; writes the ``out_*`` arrays (see
     :func:`fitter.synthesis_grow.finish_texels`) and adds to ``stats``. With ``workdir``
-    the representatives and the finished chunks are kept there and a rerun resumes."""
+    the representatives and the finished chunks are kept there and a rerun resumes. With
+    an ``engine`` that uses Dask, memory-mapped inputs and a ``workdir``, step (3)'s chunks
+    are its tasks (:mod:`fitter.synthesis_texels`)."""
     from sklearn.neighbors import NearestNeighbors
 
     n = len(tables)
@@ -181,63 +192,43 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
 
     # (3): every texel against its representative and its nearest representatives
     t = time.perf_counter()
-    rep_g, rep_c = shape_features(rep_tables, rep_known)
-    rep_spec = ExampleSpectra(rep_g[:, reach], rep_known[:, reach])
-    turn_g, turn_k, turn_t = Turnable(rep_g), Turnable(rep_known), Turnable(rep_tables)
+    reps = Representatives(rep_tables, rep_known, rep_conf, reach)
     n_cand = int(min(params.n_candidates, len(rep_idx)))
-    n_refine = int(min(params.n_refine, n_cand))
     nn = NearestNeighbors(n_neighbors=n_cand, algorithm="ball_tree").fit(desc[rep_idx])
     chunks = chunk_ranges(n, params.chunk)
     start = int(state.get("chunks_done", 0))
-    for ci in tqdm(range(start, len(chunks)), desc="synthesis", disable=not progress,
-                   initial=start, total=len(chunks)):
-        a, b = chunks[ci]
-        work = read_rows(tables, a, b, np.float32, copy=True)
-        known = read_rows(observed, a, b, bool, copy=True)
-        g, c = shape_features(work, known)
-        ts = TargetSpectra(g[:, reach], known[:, reach])
-        own = slot[labels[a:b]]
-        cand = nn.kneighbors(desc[a:b], return_distance=False)
-        has_own = (cand == own[:, None]).any(1)
-        cand[~has_own, -1] = own[~has_own]
-        mo = min_overlap_bins(params, ts.count)
-        rows = np.arange(b - a)
-        # integer-shift search against every candidate ...
-        d_int = np.empty(cand.shape, np.float32)
-        s_int = np.empty(cand.shape, np.int64)
-        for j in range(n_cand):
-            es = rep_spec.take(cand[:, j])
-            st = correlations_paired(ts, es, n_phi)                  # 4 × (n_phi, P)
-            d = integer_distances(st, mo[None], es.count[None], params.min_gain)
-            s_int[:, j] = np.argmin(d, axis=0)
-            d_int[:, j] = d[s_int[:, j], rows]
-        # ... then the sub-bin refinement and the blend for the best n_refine only
-        keep = np.argsort(d_int, axis=1)[:, :n_refine]
-        cand = np.take_along_axis(cand, keep, axis=1)
-        s_int = np.take_along_axis(s_int, keep, axis=1)
-        angle = np.empty(cand.shape, np.float32)
-        dist = np.empty(cand.shape, np.float32)
-        alpha = np.empty(cand.shape, np.float32)
-        for j in range(n_refine):
-            angle[:, j], dist[:, j], alpha[:, j] = refine_rotation(
-                g, known, turn_g, turn_k, s_int[:, j], mo, params.min_gain, params.substeps,
-                rows=cand[:, j])
-        count_evaluations(stats, (b - a) * n_cand, cand.size, n_phi, params.substeps)
-        holes = ~known & reach[None, :, None]
-        conf = np.ones(b - a)
-        vals, filled, fconf = blend(grid, turn_t, turn_k, cand, rep_conf[cand],
-                                    angle, dist, alpha, c, rep_c[cand], holes, params)
-        work = np.where(filled, vals, work)
-        known |= filled
-        got = np.isfinite(fconf) & filled.reshape(b - a, -1).any(1)
-        conf[got] = fconf[got]
-        finish_texels(grid, a, b, work, known, filled, conf, reach, params, out_tables,
-                      out_synth, out_conf, out_complete)
+    jobs = [_texel_chunk(grid, params, reach, tables, observed, reps, reps_path, nn, desc, slot[labels[a:b]],
+                         a, b, workdir) for a, b in chunks[start:]]
+    on_dask = engine is not None and reps_path is not None and engine.uses_dask(len(jobs)) \
+        and all(isinstance(x, np.memmap) for x in (tables, observed))
+    if on_dask:
+        for x in (tables, observed):
+            x.flush()                          # every worker reads the maps' files
+        files = [replace(j, tables=Path(tables.filename), observed=Path(observed.filename), reps=reps_path)
+                 for j in jobs]
+        with tqdm(total=len(chunks), initial=len(chunks) - len(jobs), desc="synthesis (texels)",
+                  disable=not progress) as bar:
+            todo = [j for j in files if not j.checkpoint.is_file()]
+            engine.run(todo, bar, "fitter.synthesis_texels:fill_chunk")
+        jobs = files
+    for ci, job in enumerate(tqdm(jobs, desc="synthesis", disable=not progress or on_dask), start):
+        a, b = job.texels.start, job.texels.stop
+        if on_dask:
+            with np.load(job.checkpoint) as z:
+                out = {k: z[k] for k in OUTPUTS}
+        else:
+            out = fill_chunk(replace(job, checkpoint=None))
+        count_evaluations(stats, (b - a) * n_cand, job.candidates.shape[0] * min(params.n_refine, n_cand),
+                          grid.n_phi, params.substeps)
+        for arr, k in zip((out_tables, out_synth, out_conf, out_complete), OUTPUTS):
+            arr[a:b] = out[k]
         if state_path is not None:
             for arr in (out_tables, out_synth, out_conf, out_complete):
                 arr.flush()
             state["chunks_done"] = ci + 1
             _save_state(state_path, state)
+        if on_dask:
+            job.checkpoint.unlink(missing_ok=True)
         for arr in (out_tables, out_synth):
             release(arr[a:b])                  # written: out of the resident set
     stats["time_texels_s"] = time.perf_counter() - t

@@ -63,13 +63,14 @@ def _killer(marker, start, stage="fit", every=False):
     time. Other chunks run as usual. A closure, so Dask sends it by value to the workers."""
     task, extract = engine._task, pipeline.extract_samples
 
-    def kill_once(chunk, keep_heap):
+    def kill_once(name, chunk, keep_heap):
         if chunk.stage == stage and chunk.texels.start == start and (every or not marker.exists()):
-            extract(chunk.capture, chunk.manifest, texels=chunk.texels, strict=chunk.strict)
+            if stage != "synthesis":
+                extract(chunk.capture, chunk.manifest, texels=chunk.texels, strict=chunk.strict)
             with open(marker, "a") as f:
                 f.write(f"{os.getpid()}\n")
             os._exit(1)
-        return task(chunk, keep_heap)
+        return task(name, chunk, keep_heap)
     return kill_once
 
 
@@ -165,3 +166,38 @@ def test_cli_unreachable_scheduler_is_a_clear_error(capture, tmp_path, capsys, m
             assert "--scheduler" in err
     assert codes == [1, 2]
     assert not (tmp_path / "m").exists()
+
+
+def _synthesis_inputs(folder):
+    """Partial tables of a 16 × 16 concentric brushed metal as memory maps (what the
+    pipeline hands synthesis): 4 chunks of 64 texels."""
+    from synthesis_testdata import default_manifest, partial_capture
+
+    from microfacet.grid import NDFGrid
+    grid = NDFGrid(16, 48)
+    mat = tabulate_material("ggx", 0.08, 0.35, texels=(16, 16), grid=grid, pattern="concentric")
+    pc = partial_capture(mat, default_manifest((16, 16), 0.04), noise=0.01, scale_range=(0.5, 2.0), seed=1)
+    for name, a in (("tables", pc.tables), ("observed", pc.observed)):
+        np.save(folder / f"{name}.npy", a)
+    return grid, np.load(folder / "tables.npy", mmap_mode="r+"), np.load(folder / "observed.npy", mmap_mode="r+")
+
+
+def test_synthesis_texels_on_two_workers_give_the_arrays_of_one_process(cluster, tmp_path, monkeypatch):
+    """Synthesis's per-texel stage (fitter.synthesis_texels) as tasks on an existing
+    cluster: identical outputs to this process's, also when a worker dies mid-chunk, and
+    no chunk checkpoint left behind."""
+    from fitter.synthesis import synthesize
+
+    c, client = cluster
+    grid, tables, observed = _synthesis_inputs(tmp_path)
+    here = synthesize(grid, tables, observed, progress=False, workdir=tmp_path / "here", chunk=64)
+    marker = tmp_path / "killed"
+    monkeypatch.setattr(engine, "_task", _killer(marker, start=64, stage="synthesis"))
+    with engine.ChunkEngine(scheduler=c.scheduler_address, progress=False) as e:
+        there = synthesize(grid, tables, observed, progress=False, workdir=tmp_path / "there", chunk=64,
+                           engine=e)
+    assert len(marker.read_text().split()) == 1             # a worker did die, once
+    for name in ("tables", "synthesized", "confidence", "complete"):
+        assert np.array_equal(np.asarray(getattr(here, name)), np.asarray(getattr(there, name))), name
+    assert here.stats["distance_evaluations"] == there.stats["distance_evaluations"]
+    assert not list((tmp_path / "there").glob("texels_*.npz"))
