@@ -201,3 +201,12 @@ def test_synthesis_texels_on_two_workers_give_the_arrays_of_one_process(cluster,
         assert np.array_equal(np.asarray(getattr(here, name)), np.asarray(getattr(there, name))), name
     assert here.stats["distance_evaluations"] == there.stats["distance_evaluations"]
     assert not list((tmp_path / "there").glob("texels_*.npz"))
+
+
+def test_the_dashboard_is_served(cluster):
+    """The dashboard whose address a run prints answers (bokeh is installed)."""
+    import urllib.request
+
+    c, client = cluster
+    with urllib.request.urlopen(client.dashboard_link, timeout=30) as r:
+        assert r.status == 200 and b"Dask" in r.read()
