@@ -262,10 +262,29 @@ class PartialNDFFit:
                 hold, diffuse = hold_broad(r.lobe, single, diffuse, ggx)
                 _, _, p = _specular(c, diffuse, *r.sigma)
         floor = noise_misfit(r.e, r.prior_s, signal_weight(c.valid, r.e))
-        eta = search_eta(lambda e: self._prior(c, e, r.lobe, counts, search=True).residual,
-                         c.cos_d, p, r.start.eta, floor, self.n_eta, self.eta_tolerance, coarse=first)
-        eta = _measured_eta(c, eta)
-        return Start(eta, counts, ggx, hold, diffuse, r.tables, r.lobe, r.tables)
+        return Start(self._search_eta(c, r, p, counts, floor, first), counts, ggx, hold, diffuse, r.tables,
+                     r.lobe, r.tables)
+
+    def _search_eta(self, c: ChunkInputs, r: Round, p, counts, floor, first: bool):
+        """η per texel by the rule of :func:`fitter.eta_search.search_eta` (the prior's misfit
+        over η from ``r``'s P = ``p``), searched only where the joint fit did not determine
+        η; the others take the joint fit's (:func:`_measured_eta`). Each texel's search is
+        its own, so leaving texels out changes nothing for the rest."""
+        todo = np.flatnonzero(~_eta_measured(c))
+        eta = _measured_eta(c, r.start.eta)
+        if todo.size == 0:
+            return eta
+        every = todo.size == c.ok.size          # no copies of the chunk's arrays then
+        sub = slice(None) if every else todo
+        lobe, cnt = (r.lobe, counts) if every else (r.lobe.subset(todo), None if counts is None else counts[todo])
+
+        def misfit(e):
+            return fit_prior(e, signal_weight(c.valid[:, sub], e), c.feats_t[sub], c.feats_q[:, sub],
+                             c.cos4[:, sub], self.lobes, self.sweeps, lobe, cnt).residual
+
+        eta[todo] = search_eta(misfit, c.cos_d[:, sub], p[:, sub], r.start.eta[sub], floor[sub], self.n_eta,
+                               self.eta_tolerance, coarse=first)
+        return eta
 
     def _round(self, c: ChunkInputs, start: Start) -> Round:
         """The σ/D fixed-point iteration at ``start.eta``, from ``start``."""
@@ -371,12 +390,15 @@ class PartialNDFFit:
         return tables, ks_y, prior_s
 
 
-def _measured_eta(c: ChunkInputs, eta):
-    """``eta`` (N,), with the joint fit's η where the data determine it (several cameras,
+def _eta_measured(c: ChunkInputs) -> np.ndarray:
+    """(N,) bool: the texels whose η the joint fit determines (several cameras, a free η:
     :func:`fitter.joint_lobe.eta_determined`)."""
-    if c.joint is None:
-        return eta
-    return np.where(eta_determined(c.joint), c.joint.params_["eta"], eta)
+    return np.zeros(c.ok.size, bool) if c.joint is None else eta_determined(c.joint)
+
+
+def _measured_eta(c: ChunkInputs, eta):
+    """A copy of ``eta`` (N,) with the joint fit's η where it determines η."""
+    return np.where(_eta_measured(c), c.joint.params_["eta"], eta) if c.joint is not None else np.array(eta)
 
 
 def _specular(c: ChunkInputs, diffuse, sig_i, sig_o):

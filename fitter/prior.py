@@ -77,6 +77,12 @@ class LobeFit:
     counts: np.ndarray | None = None   # (N,) lobes in use per texel (lobes="auto")
     pair: np.ndarray | None = None     # (N, 2, 6) the two-lobe fit, to warm-start the next one
 
+    def subset(self, sel) -> "LobeFit":
+        """The fits of texels ``sel`` (indices)."""
+        def take(a):
+            return None if a is None else a[sel]
+        return LobeFit(self.beta[sel], take(self.residual), take(self.counts), take(self.pair))
+
     def evaluate(self, feats, cos4):
         """E at per-texel directions: features (..., N, 6), cos⁴θ (..., N) → (..., N)."""
         if feats.ndim == 3 and np.ndim(cos4) == 2:        # at the samples (Q, N): compiled

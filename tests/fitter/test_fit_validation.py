@@ -124,7 +124,7 @@ def test_two_views_of_a_ggx_texel_take_its_joint_fit(tmp_path):
     assert FIT_FLAGS["joint_lobe"] == 128
 
 
-def test_two_views_give_the_table_the_measured_eta(tmp_path):
+def test_two_views_give_the_table_the_measured_eta(tmp_path, monkeypatch):
     """With two cameras and a free η, the table is fitted at the joint fit's η where the data
     determine it (fitter.partial._measured_eta), not at the per-texel rule's. On a
     Beckmann NDF (outside the shape prior's GGX family) the rule drifts to the largest η its
@@ -132,6 +132,15 @@ def test_two_views_give_the_table_the_measured_eta(tmp_path):
     mat = tabulate_material("beckmann", 0.2, 0.35, rotation_deg=30.0, eta=1.6, ks=0.4, albedo=ALBEDO,
                             texels=(3, 3))
     s = _two_view_samples(tmp_path, mat, (12, 12))
+    import fitter.partial as partial
+    searched = []
+
+    def search_eta(misfit, cos_d, *args, **kw):          # the rule, on the texels it is asked for
+        searched.append(cos_d.shape[1])
+        return real_search(misfit, cos_d, *args, **kw)
+    real_search = partial.search_eta
+    monkeypatch.setattr(partial, "search_eta", search_eta)
     fit = PartialNDFFit(lobes=1, lobe_fallback=False).fit(s)
     assert not fit.parametric_.any()
     assert np.allclose(fit.eta_, 1.6, rtol=0.12)
+    assert searched == []                                  # every η measured: no search at all
