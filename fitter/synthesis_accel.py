@@ -122,7 +122,7 @@ def _save_state(path, state):
 
 
 # -- the accelerated search ---------------------------------------------------------------------
-def _texel_chunk(grid, params, reach, tables, observed, reps, reps_path, nn, desc, own, a, b, workdir):
+def _texel_chunk(grid, params, reach, tables, observed, reps, nn, desc, own, a, b, workdir):
     """Step (3)'s job for texels a:b: their candidates (the nearest representatives, with
     their own cluster's in the last place if it is not among them)."""
     cand = nn.kneighbors(desc[a:b], return_distance=False)
@@ -197,8 +197,8 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
     nn = NearestNeighbors(n_neighbors=n_cand, algorithm="ball_tree").fit(desc[rep_idx])
     chunks = chunk_ranges(n, params.chunk)
     start = int(state.get("chunks_done", 0))
-    jobs = [_texel_chunk(grid, params, reach, tables, observed, reps, reps_path, nn, desc, slot[labels[a:b]],
-                         a, b, workdir) for a, b in chunks[start:]]
+    jobs = [_texel_chunk(grid, params, reach, tables, observed, reps, nn, desc, slot[labels[a:b]], a, b, workdir)
+            for a, b in chunks[start:]]
     on_dask = engine is not None and reps_path is not None and engine.uses_dask(len(jobs)) \
         and all(isinstance(x, np.memmap) for x in (tables, observed))
     if on_dask:
