@@ -164,6 +164,9 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
         rep_tables, rep_known, rep_conf = z["rep_tables"], z["rep_known"], z["rep_conf"]
         stats.update(json.loads(str(z["stats"])))
     else:
+        if workdir is not None:                # chunk checkpoints of other representatives
+            for stale in Path(workdir).glob("texels_*.npz"):
+                stale.unlink()
         desc = _descriptors_all(grid, tables, observed, params, progress)
         labels, rep_idx, slot = cluster_representatives(desc, n_clusters, seed)
         stats["time_cluster_s"] = time.perf_counter() - t
