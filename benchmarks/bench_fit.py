@@ -238,7 +238,8 @@ def main():
     ap.add_argument("--lights", type=int, nargs=2, default=[20, 20])
     ap.add_argument("--chunk", type=int, default=2048)
     ap.add_argument("--max-chunks", type=int, default=2)
-    ap.add_argument("--lobes", type=int, default=1)
+    ap.add_argument("--lobes", type=lambda v: v if v == "auto" else int(v), default=1,
+                    help="lobes of the shape prior: 1, 2, … or auto (fit-material fit's default)")
     ap.add_argument("--ndf", default="ggx", help="ground-truth NDF (satin2 with --lobes 2)")
     ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
                     help="heap setting: fit-material's (keep freed memory) or glibc's default")

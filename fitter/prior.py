@@ -242,7 +242,11 @@ def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int =
     n = e.shape[1]
 
     def part(sel, k):
-        sub = fit_lobes(e[:, sel], weight[:, sel], feats_t[sel], feats_q[:, sel], cos4[:, sel], k,
+        # a mask on the texel axis gives strided copies: made contiguous once here, not
+        # again by every lobe evaluation of the sweeps (LobeFit._common)
+        def cols(a):
+            return np.ascontiguousarray(a[:, sel])
+        sub = fit_lobes(cols(e), cols(weight), feats_t[sel], cols(feats_q), cols(cos4), k,
                         sweeps=sweeps, init=None if init is None or k == 1 else init[sel])
         return sub.beta, sub.residual
 
