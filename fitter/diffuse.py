@@ -51,30 +51,37 @@ def percentile_diffuse(rho, valid, percentile: float):
     return np.stack([masked_quantile(rho[..., k], valid, percentile / 100) for k in range(3)], -1)
 
 
-def ggx_diffuse(samples: TexelSamples):
+def ggx_diffuse(samples: TexelSamples, albedo=None):
     """a_d/π (N, 3) of a per-texel anisotropic GGX fit (:class:`fitter.baselines.AnisotropicGGX`),
     whose rigid lobe separates a broad lobe from the diffuse part where the fixed point
     of :func:`prior_diffuse` moves a_d only slowly (from a percentile start, k_s of an
-    α = 0.7 GGX was 27 % off after the iterations; see also :func:`hold_broad`)."""
-    ggx = AnisotropicGGX().fit(samples)
-    return np.maximum(np.nan_to_num(ggx.params_["albedo"] / np.pi), 0.0)
+    α = 0.7 GGX was 27 % off after the iterations; see also :func:`hold_broad`).
+    ``albedo`` (N, 3): that fit's, where it was made already."""
+    if albedo is None:
+        albedo = AnisotropicGGX().fit(samples).params_["albedo"]
+    return np.maximum(np.nan_to_num(albedo / np.pi), 0.0)
 
 
 def initial_diffuse(samples: TexelSamples, rho, valid, single, ggx, current=None,
-                    percentile: float = 5.0, use_ggx: bool = True):
+                    percentile: float = 5.0, use_ggx: bool = True, fitted: AnisotropicGGX | None = None):
     """a_d/π to start from (N, 3), and the GGX albedo ``ggx`` (N, 3; NaN where not fitted)
     with the ``single`` texels' filled in. For texels whose prior is a ``single`` lobe,
     with ``use_ggx`` (``diffuse_start`` "ggx"): the albedo of a per-texel anisotropic GGX
     fit to ``samples`` (:func:`ggx_diffuse`). For the others (GGX cannot fit a satin's two
     lobes): ``current``, or the ``percentile`` of ρ (docs/method.md §5.2). With "auto"
     lobes the single-lobe texels restart from the GGX albedo once their count is chosen
-    (end of round 0); a GGX start before the choice misleads it on satin texels."""
+    (end of round 0); a GGX start before the choice misleads it on satin texels.
+    ``fitted``: that GGX fit of every texel of ``samples`` where it was made already (the
+    chunk's joint fit, :mod:`fitter.joint_lobe`; each texel's fit is its own, so it is
+    the ``single`` texels' fit too)."""
     if current is None:
         current = percentile_diffuse(rho, valid, percentile)
     d = np.maximum(np.nan_to_num(current), 0.0)
     if use_ggx and np.any(single):
         ggx = ggx.copy()
-        d[single] = ggx[single] = ggx_diffuse(samples.subset(np.flatnonzero(single)))
+        sel = np.flatnonzero(single)
+        d[single] = ggx[single] = ggx_diffuse(samples.subset(sel),
+                                              None if fitted is None else fitted.params_["albedo"][sel])
     return d, ggx
 
 

@@ -240,7 +240,7 @@ class PartialNDFFit:
         n, g = c.ok.size, self.grid
         diffuse, ggx = initial_diffuse(s, c.rho, c.valid, np.full(n, self.lobes == 1), np.full((n, 3), np.nan),
                                        percentile=self.diffuse_percentile,
-                                       use_ggx=self.diffuse_start == "ggx")
+                                       use_ggx=self.diffuse_start == "ggx", fitted=c.joint)
         tables = c.base if self.init is None else np.broadcast_to(
             g.normalise(np.asarray(self.init, np.float64).reshape(-1, g.size)), (n, g.size))
         eta = _measured_eta(c, np.full(n, ETA_START)) if fixed_eta is None else np.array(fixed_eta, np.float64)
@@ -258,7 +258,7 @@ class PartialNDFFit:
                 single = counts == 1 if counts is not None else np.full(c.ok.size, r.lobe.beta.shape[1] == 1)
                 if counts is not None:
                     diffuse, ggx = initial_diffuse(s, c.rho, c.valid, single, ggx, diffuse,
-                                                   use_ggx=self.diffuse_start == "ggx")
+                                                   use_ggx=self.diffuse_start == "ggx", fitted=c.joint)
                 hold, diffuse = hold_broad(r.lobe, single, diffuse, ggx)
                 _, _, p = _specular(c, diffuse, *r.sigma)
         floor = noise_misfit(r.e, r.prior_s, signal_weight(c.valid, r.e))
