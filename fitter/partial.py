@@ -277,12 +277,8 @@ class PartialNDFFit:
         every = todo.size == c.ok.size          # no copies of the chunk's arrays then
         sub = slice(None) if every else todo
         lobe, cnt = (r.lobe, counts) if every else (r.lobe.subset(todo), None if counts is None else counts[todo])
-
-        def misfit(e):
-            return fit_prior(e, signal_weight(c.valid[:, sub], e), c.feats_t[sub], c.feats_q[:, sub],
-                             c.cos4[:, sub], self.lobes, self.sweeps, lobe, cnt).residual
-
-        eta[todo] = search_eta(misfit, c.cos_d[:, sub], p[:, sub], r.start.eta[sub], floor[sub], self.n_eta,
+        eta[todo] = search_eta(lambda e: self._prior(c, e, lobe, cnt, search=True, texels=sub).residual,
+                               c.cos_d[:, sub], p[:, sub], r.start.eta[sub], floor[sub], self.n_eta,
                                self.eta_tolerance, coarse=first)
         return eta
 
@@ -355,13 +351,15 @@ class PartialNDFFit:
         from microfacet.analytic import make_ndf
         return self.grid.tabulate(make_ndf("ggx", 0.3)).ravel()
 
-    def _prior(self, c: ChunkInputs, e, warm=None, counts=None, search=False) -> LobeFit:
-        """The shape prior for estimates ``e`` = k_s D at the samples: fitted lobes
+    def _prior(self, c: ChunkInputs, e, warm=None, counts=None, search=False, texels=slice(None)) -> LobeFit:
+        """The shape prior for estimates ``e`` = k_s D at the samples of the chunk's
+        ``texels`` (all, or indices; ``warm`` and ``counts`` theirs): fitted lobes
         (warm-started from ``warm``; ``counts`` per texel once chosen) with their misfit
         (:func:`fitter.prior.lobe_misfit`); in :func:`refit` too."""
         sweeps = self.sweeps if warm is None or search else self.warm_sweeps
-        return fit_prior(e, signal_weight(c.valid, e), c.feats_t, c.feats_q, c.cos4, self.lobes,
-                         sweeps, warm, counts)
+        t = texels
+        return fit_prior(e, signal_weight(c.valid[:, t], e), c.feats_t[t], c.feats_q[:, t], c.cos4[:, t],
+                         self.lobes, sweeps, warm, counts)
 
     @staticmethod
     def _completed(c: ChunkInputs, tables):
