@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -122,13 +122,14 @@ def _save_state(path, state):
 
 
 # -- the accelerated search ---------------------------------------------------------------------
-def _texel_chunk(grid, params, reach, tables, observed, reps, nn, desc, own, a, b, workdir):
+def _texel_chunk(grid, params, reach, tables, observed, reps, nn, desc, own, a, b, folder):
     """Step (3)'s job for texels a:b: their candidates (the nearest representatives, with
-    their own cluster's in the last place if it is not among them)."""
+    their own cluster's in the last place if it is not among them), and its checkpoint in
+    ``folder`` (None: the job returns its outputs)."""
     cand = nn.kneighbors(desc[a:b], return_distance=False)
     has_own = (cand == own[:, None]).any(1)
     cand[~has_own, -1] = own[~has_own]
-    checkpoint = None if workdir is None else Path(workdir).absolute() / f"texels_{a:09d}_{b:09d}.npz"
+    checkpoint = None if folder is None else folder / f"texels_{a:09d}_{b:09d}.npz"
     return TexelChunk("synthesis", slice(a, b), checkpoint, tables, observed, reps, cand, reach, params, grid)
 
 
@@ -200,27 +201,26 @@ def accelerated(grid, tables, observed, reach, params: SynthesisParams, stats, n
     nn = NearestNeighbors(n_neighbors=n_cand, algorithm="ball_tree").fit(desc[rep_idx])
     chunks = chunk_ranges(n, params.chunk)
     start = int(state.get("chunks_done", 0))
-    jobs = [_texel_chunk(grid, params, reach, tables, observed, reps, nn, desc, slot[labels[a:b]], a, b, workdir)
-            for a, b in chunks[start:]]
-    on_dask = engine is not None and reps_path is not None and engine.uses_dask(len(jobs)) \
+    on_dask = engine is not None and reps_path is not None and engine.uses_dask(len(chunks) - start) \
         and all(isinstance(x, np.memmap) for x in (tables, observed))
-    if on_dask:
+    if on_dask:                                # a worker reads files and writes a checkpoint
         for x in (tables, observed):
-            x.flush()                          # every worker reads the maps' files
-        files = [replace(j, tables=Path(tables.filename), observed=Path(observed.filename), reps=reps_path)
-                 for j in jobs]
-        with tqdm(total=len(chunks), initial=len(chunks) - len(jobs), desc="synthesis (texels)",
-                  disable=not progress) as bar:
-            todo = [j for j in files if not j.checkpoint.is_file()]
-            engine.run(todo, bar, "fitter.synthesis_texels:fill_chunk")
-        jobs = files
+            x.flush()
+        sources, folder = (Path(tables.filename), Path(observed.filename), reps_path), Path(workdir).absolute()
+    else:
+        sources, folder = (tables, observed, reps), None
+    jobs = [_texel_chunk(grid, params, reach, *sources, nn, desc, slot[labels[a:b]], a, b, folder)
+            for a, b in chunks[start:]]
+    if on_dask:
+        with tqdm(total=len(chunks), initial=start, desc="synthesis (texels)", disable=not progress) as bar:
+            engine.run([j for j in jobs if not j.checkpoint.is_file()], bar, "fitter.synthesis_texels:fill_chunk")
     for ci, job in enumerate(tqdm(jobs, desc="synthesis", disable=not progress or on_dask), start):
         a, b = job.texels.start, job.texels.stop
         if on_dask:
             with np.load(job.checkpoint) as z:
                 out = {k: z[k] for k in OUTPUTS}
         else:
-            out = fill_chunk(replace(job, checkpoint=None))
+            out = fill_chunk(job)
         count_evaluations(stats, (b - a) * n_cand, job.candidates.shape[0] * min(params.n_refine, n_cand),
                           grid.n_phi, params.substeps)
         for arr, k in zip((out_tables, out_synth, out_conf, out_complete), OUTPUTS):
