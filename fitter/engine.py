@@ -60,10 +60,10 @@ def resolve(task: str):
 def _task(task: str, chunk, keep_heap: bool):
     """The function named ``task`` (:func:`resolve`; ``fitter.pipeline:_fit_chunk``,
     ``fitter.synthesis_texels:fill_chunk``) on ``chunk``, on a worker: the checkpoint's
-    path. By name, so that the worker runs its own import of it. Set per task rather than per worker, so that it holds on any cluster's workers,
-    however they were started: freed memory kept as the client's process does
-    (:mod:`fitter.heap`; idempotent). BLAS is single-threaded inside the chunk's fit
-    (:func:`fitter.pipeline._fit_chunk`), as in the client's process."""
+    path. By name, so that the worker runs its own import of it. Freed memory is kept as
+    in the client's process (:mod:`fitter.heap`; idempotent), set per task rather than
+    per worker so that it holds on any cluster's workers, however they were started;
+    BLAS is single-threaded inside each chunk function, as in the client's process."""
     if keep_heap:
         heap.keep_freed_memory()
     return resolve(task)(chunk)

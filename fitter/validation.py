@@ -145,14 +145,16 @@ def with_joint(joint, model, completed, weights, tables, ks, eta, diffuse):
 def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
     """Step 8 of :class:`fitter.partial.PartialNDFFit`: each texel's candidate
     (:func:`choose_model`) and the chunk's tables (N, size), k_s (N, 3), η (N,) and a_d/π
-    (N, 3) with it.
+    (N, 3) with it. The joint fit ``c.joint``, which chooses its own η, is a candidate
+    where the chunk has one (a free η, several cameras: one view cannot fix η) and only
+    where its η is determined (:func:`fitter.joint_lobe.eta_determined`).
 
     Parameters
     ----------
     grid : NDFGrid
         The tables' layout.
     s : TexelSamples
-        The chunk's samples (for the joint fit).
+        The chunk's samples (for the joint fit's errors).
     c, r : chunk inputs and last round of :class:`fitter.partial.PartialNDFFit`
     fresnel : ndarray, (Q, N)
         F̂(i·h; η) at the samples, η of the round.
@@ -161,10 +163,6 @@ def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
         texel takes its lobe.
     completed : callable
         Tables (N, size) → the same with the unobserved bins the fit keeps there.
-
-    The joint fit ``c.joint``, which chooses its own η, is a candidate where the chunk has
-    one (a free η, several cameras: one view cannot fix η) and only where its η is
-    determined (:func:`fitter.joint_lobe.eta_determined`).
     """
     errors, fit = table_errors(grid, c, r, fresnel), c.joint
     if fit is not None:
