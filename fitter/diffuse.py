@@ -15,6 +15,7 @@ import numpy as np
 
 from microfacet.ops import LUMINANCE
 
+from . import order_kernels
 from .baselines import AnisotropicGGX
 from .prior import LobeFit, lobe_width
 from .samples import TexelSamples
@@ -31,18 +32,11 @@ BROAD_LOBE_MISFIT = 0.05
 
 
 def masked_quantile(a, mask, q):
-    """Per-column quantile ``q`` of ``a`` (Q, N) over the rows where ``mask``; NaN for a
-    column with none (vectorised; numpy's nanquantile loops over columns)."""
-    srt = np.sort(np.where(mask, a, np.inf), axis=0)
-    cnt = mask.sum(0)
-    pos = q * np.maximum(cnt - 1, 0)
-    lo = np.floor(pos).astype(np.int64)
-    hi = np.minimum(lo + 1, np.maximum(cnt - 1, 0))
-    cols = np.arange(a.shape[1])
-    v_lo, v_hi = srt[lo, cols], srt[hi, cols]
-    with np.errstate(invalid="ignore"):
-        out = v_lo + (pos - lo) * np.where(np.isfinite(v_hi), v_hi - v_lo, 0.0)
-    return np.where(cnt > 0, out, np.nan)
+    """Per-column quantile ``q`` of ``a`` (Q, N) over the rows where ``mask`` (linear
+    interpolation, as ``numpy.quantile``); NaN for a column with none. Compiled
+    (:func:`fitter.order_kernels.masked_quantile`): numpy's nanquantile loops over
+    columns, and a sort of the whole array costs more than the two order statistics."""
+    return order_kernels.masked_quantile(np.asarray(a, np.float64), np.asarray(mask, bool), float(q))
 
 
 def percentile_diffuse(rho, valid, percentile: float):

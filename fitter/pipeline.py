@@ -131,8 +131,7 @@ def _completed_rows(c: ChunkJob) -> np.ndarray:
     """The chunk's rows of synthesis's completed tables, read from the work folder (so a
     refit task carries a path through the scheduler, not 50 MB of tables), as
     (texels, n_theta, n_phi), a copy whose pages in the map are let go (:func:`read_rows`)."""
-    tables = np.load(c.completed, mmap_mode="r")
-    return read_rows(tables, c.texels.start, c.texels.stop, np.float32).reshape(-1, *c.grid.shape)
+    return read_rows(c.completed, c.texels.start, c.texels.stop, np.float32).reshape(-1, *c.grid.shape)
 
 
 def _tables_file(tables, path: Path, n: int, grid: NDFGrid) -> Path:

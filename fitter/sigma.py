@@ -42,9 +42,13 @@ class SigmaLookup:
         idx, self.w = ops.bilinear_stencil(ops.NP, *sigma_grid.continuous_coords(k),
                                            sigma_grid.n_theta, sigma_grid.n_phi)
         idx = np.stack(idx)                                           # (4, Q+1, N)
-        used, inv = np.unique(idx, return_inverse=True)
+        # the cells used, ascending, and each index's place among them (np.unique's
+        # result, without sorting 4 (Q + 1) N indices: the cells are few)
+        used = np.flatnonzero(np.bincount(idx.ravel(), minlength=sigma_grid.size))
+        place = np.zeros(sigma_grid.size, np.int64)
+        place[used] = np.arange(used.size)
         # per texel (N, Q+1, 4), as fitter.splat_kernels.gather takes a stencil
-        self.idx = np.ascontiguousarray(inv.reshape(idx.shape).transpose(2, 1, 0), np.int64)
+        self.idx = np.ascontiguousarray(place[idx].transpose(2, 1, 0))
         self.w = np.ascontiguousarray(np.stack(np.broadcast_arrays(*self.w), -1).transpose(1, 0, 2))
         self.S = _sigma_matrix(grid, sigma_grid)[used]                # (U, size)
 

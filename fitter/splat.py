@@ -170,4 +170,4 @@ def observed_region(grid: NDFGrid, h, use, raster: int = 32, close: int = 1):
     occ = np.bincount(flat, minlength=n * raster * raster).reshape(n, raster, raster) > 0
     closed = ~_dilate(~_dilate(occ, close), close) if close else occ
     bin_cells = _disk_cells(grid.centre_directions.reshape(-1, 3), raster)
-    return closed.reshape(n, -1)[:, bin_cells]
+    return np.ascontiguousarray(closed.reshape(n, -1)[:, bin_cells])   # as the kernels take it

@@ -68,11 +68,6 @@ class TexelChunk:
     grid: NDFGrid
 
 
-def _rows(source, a, b, dtype):
-    arr = np.load(source, mmap_mode="r") if isinstance(source, (str, Path)) else source
-    return read_rows(arr, a, b, dtype, copy=True)
-
-
 def fill_chunk(job: TexelChunk):
     """The chunk's outputs (:data:`OUTPUTS`, a dict) or, with a checkpoint, their file."""
     from threadpoolctl import threadpool_limits
@@ -82,8 +77,8 @@ def fill_chunk(job: TexelChunk):
         reps = _saved_representatives(str(reps), Path(reps).stat().st_mtime, job.reach.tobytes())
     a, b = job.texels.start, job.texels.stop
     with threadpool_limits(limits=1):
-        out = _fill(job.grid, job.params, job.reach, reps, _rows(job.tables, a, b, np.float32),
-                    _rows(job.observed, a, b, bool), job.candidates)
+        out = _fill(job.grid, job.params, job.reach, reps, read_rows(job.tables, a, b, np.float32, copy=True),
+                    read_rows(job.observed, a, b, bool, copy=True), job.candidates)
     if job.checkpoint is None:
         return out
     return write_npz_atomic(job.checkpoint, **out)

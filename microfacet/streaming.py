@@ -20,6 +20,7 @@ the platform has no ``madvise``.
 from __future__ import annotations
 
 import mmap
+from pathlib import Path
 
 import numpy as np
 
@@ -68,14 +69,14 @@ def release(view) -> None:
 
 
 def read_rows(array, a: int, b: int, dtype=None, copy: bool = False) -> np.ndarray:
-    """``array[a:b]`` (as ``dtype``) in memory: from a memory map a copy, its pages
-    released; from anything else ``np.asarray`` of the rows (a view where no conversion
-    is needed) unless ``copy``.
+    """``array[a:b]`` (as ``dtype``) in memory: from a memory map (or a ``.npy`` file,
+    mapped) a copy, its pages released; from anything else ``np.asarray`` of the rows (a
+    view where no conversion is needed) unless ``copy``.
 
     Parameters
     ----------
-    array : array_like
-        Possibly an ``np.memmap``.
+    array : array_like, str or Path
+        Possibly an ``np.memmap``, or the path of a ``.npy`` file.
     a, b : int
         The rows.
     dtype : dtype, optional
@@ -88,6 +89,8 @@ def read_rows(array, a: int, b: int, dtype=None, copy: bool = False) -> np.ndarr
     np.ndarray
         Never a view of a memory map.
     """
+    if isinstance(array, (str, Path)):
+        array = np.load(array, mmap_mode="r")
     view = array[a:b]
     if not copy and not (isinstance(view, np.ndarray) and _mapping_of(view)[0] is not None):
         return np.asarray(view, dtype=dtype)

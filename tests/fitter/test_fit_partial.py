@@ -341,8 +341,12 @@ def test_fill_on_disk_takes_gaps_near_the_pole_from_their_angular_neighbours():
 
 def test_masked_quantile_matches_numpy():
     rng = np.random.default_rng(1)
-    a = rng.normal(size=(50, 7))
-    mask = rng.random((50, 7)) < 0.6
-    got = masked_quantile(a, mask, 0.3)
-    want = [np.quantile(a[mask[:, j], j], 0.3) for j in range(7)]
-    np.testing.assert_allclose(got, want)
+    for trial in range(30):                       # ties (rounded), sparse masks, q at the ends
+        a = rng.normal(size=(50, 7))
+        a = np.round(a, 1) if trial % 2 else a
+        mask = rng.random((50, 7)) < rng.uniform(0.05, 1.0)
+        mask[:, 0] = False                        # a column with no sample: NaN
+        for q in (0.0, 0.3, 0.5, 1.0):
+            got = masked_quantile(a, mask, q)
+            want = [np.quantile(a[mask[:, j], j], q) if mask[:, j].any() else np.nan for j in range(7)]
+            np.testing.assert_allclose(got, want, rtol=1e-12)
