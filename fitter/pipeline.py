@@ -1,7 +1,8 @@
 """The fit pipeline: from a capture folder to a material folder (``fit-material fit``).
 
-Pipeline (docs/method.md §5-6): per chunk of texels, BRDF samples from the images
-(:func:`fitter.samples.extract_samples`) and the partial fit
+Pipeline (docs/method.md §5-6): every image read once into the sample cache in the work
+folder (:mod:`fitter.sample_cache`); per chunk of texels, its BRDF samples from the cache
+and the partial fit
 (:class:`fitter.partial.PartialNDFFit`); then, unless ``--no-synthesis`` is given,
 synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.partial.refit`
 redoes σ, the observed bins, k_s and η with the completed tables (docs/method.md §5.5).
@@ -51,7 +52,11 @@ from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 
 from .eta_pool import pool_over_materials
 from .partial import PartialNDFFit, refit
 from .quality import bounded_parameters, flag_counts
-from .samples import extract_samples, merge_exclusions, summarize_exclusions
+from .sample_cache import cached_samples, write_sample_cache
+from .samples import merge_exclusions, summarize_exclusions
+
+#: The sample cache's folder in the work folder (:mod:`fitter.sample_cache`).
+SAMPLES = "samples"
 
 #: The documented fallback in unobserved bins (docs/fitting.md, "The shape prior").
 FALLBACK = ("unobserved bins hold the per-texel fitted sum of sheared anisotropic GGX "
@@ -107,6 +112,7 @@ class ChunkJob:
     grid: NDFGrid
     options: dict                        # PartialNDFFit / refit keyword arguments
     strict: bool
+    samples: Path                        # the sample cache (fitter.sample_cache) in the work folder
     completed: Path | None = None        # refit: synthesis's tables (.npy); the chunk reads its rows
 
 
@@ -118,7 +124,7 @@ def _fit_chunk(c: ChunkJob) -> Path:
     the cores)."""
     from threadpoolctl import threadpool_limits
 
-    samples = extract_samples(c.capture, c.manifest, texels=c.texels, strict=c.strict)
+    samples = cached_samples(c.samples, c.manifest, c.texels)
     with threadpool_limits(limits=1):
         fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
                else refit(samples, _completed_rows(c), c.grid, **c.options))
@@ -169,7 +175,7 @@ def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict,
     capture, work = Path(capture).absolute(), Path(work).absolute()
     chunks = [ChunkJob(stage, capture, manifest, slice(a, min(a + chunk, n)),
                        work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, own(a, a + chunk), strict,
-                       completed)
+                       work / SAMPLES, completed)
               for a in range(0, n, chunk)]
     todo = [c for c in chunks if not c.checkpoint.is_file()]
     engine = engine or ChunkEngine(progress=progress)
@@ -385,11 +391,13 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
                            engine, progress, completed)
 
     stats = {}
+    read = write_sample_cache(capture, manifest, work / SAMPLES, strict, progress=progress)   # each image once
     if options["pool_eta"]:
         search, _ = run("eta-search", eta_misfit=True, lobe_fallback=False)   # only its misfits count
         kw["eta"], clusters = pool_over_materials(search, options["eta_clusters"])
         stats["pooled_eta"] = options["pooled_eta"] = clusters
-    first, exclusions = run("fit")
+    first, _ = run("fit")
+    exclusions = read            # the cache's report: the chunks' own are empty
     stats["iterations"] = len(first["history"])
     partial = _material(grid, first, _texel_maps(first, w, h), w, h,
                         provenance={"stage": "partial", "capture": str(capture)})

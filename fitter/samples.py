@@ -194,39 +194,19 @@ def extract_samples(folder, manifest: Manifest | None = None, texels=None, stric
     radiance = np.zeros((q, n, 3))
     blocked = occluded(manifest, x) & inside
     valid = inside & ~blocked
-    ex = {"missing": [], "corrupt": {}, "nonfinite": {}, "saturated": {},
-          "outside": int(np.count_nonzero(~inside)),
-          "occluded": {im.file: int(c) for im, c in zip(manifest.images, blocked.sum(axis=1)) if c}}
+    ex = new_exclusions(manifest, inside, blocked)
     images = manifest.images
     if progress:
         from tqdm import tqdm
         images = tqdm(images, desc="reading images", unit="img", leave=False)
     for k, im in enumerate(images):
-        path = folder / im.file
-        if not path.is_file():
-            ex["missing"].append(im.file)
+        read = image_radiance(folder, im, cam, (prow, pcol, pw, inside), ex)
+        if read is None:
             valid[k] = False
-            continue
-        try:
-            pix = read_channel(path, "RGB", (cam.height, cam.width, 3))
-        except FormatError as e:
-            ex["corrupt"][im.file] = e.problem
-            valid[k] = False
-            continue
-        taps = pix[prow, pcol].astype(np.float64)              # (N, 4, 3) raw pixel values
-        finite = np.all(np.isfinite(taps), axis=(1, 2))
-        saturated = finite & np.any(taps >= cam.saturation, axis=(1, 2))
-        bad_nf = inside & ~finite
-        bad_sat = inside & saturated
-        if bad_nf.any():
-            ex["nonfinite"][im.file] = int(bad_nf.sum())
-        if bad_sat.any():
-            ex["saturated"][im.file] = int(bad_sat.sum())
-        ok = finite & ~saturated
-        valid[k] &= ok
-        radiance[k] = np.where(ok[:, None], np.einsum("nt,ntc->nc", pw, np.nan_to_num(taps)), 0.0)
-        radiance[k] /= im.exposure_s
-    _check_usable(folder, manifest, ex, strict, min_image_fraction)
+        else:
+            radiance[k], ok = read
+            valid[k] &= ok
+    check_usable(folder, manifest, ex, strict, min_image_fraction)
     intensity = np.stack([im.intensity for im in manifest.images])
     rho = brdf_from_radiance(radiance, intensity, wi, dist2)
     valid &= np.all(np.isfinite(rho), axis=-1)
@@ -234,7 +214,43 @@ def extract_samples(folder, manifest: Manifest | None = None, texels=None, stric
     return TexelSamples(rows, cols, wi, wo, rho, valid, ex)
 
 
-def _check_usable(folder, manifest, ex, strict, min_image_fraction):
+def new_exclusions(manifest: Manifest, inside, blocked) -> dict:
+    """The exclusion report (module docstring) of texels with footprints ``inside`` (N,)
+    and LED-bar occlusions ``blocked`` (Q, N) under ``manifest``'s images, before any is read."""
+    return {"missing": [], "corrupt": {}, "nonfinite": {}, "saturated": {},
+            "outside": int(np.count_nonzero(~inside)),
+            "occluded": {im.file: int(c) for im, c in zip(manifest.images, blocked.sum(axis=1)) if c}}
+
+
+def image_radiance(folder, im, cam: Camera, taps, ex: dict):
+    """Radiance (N, 3) at the texels of one image ``im`` of camera ``cam`` (bilinear
+    ``taps`` = rows, cols, weights, inside of :func:`bilinear_taps`) and which texels'
+    taps are usable (N,), or None where the file is missing or corrupt; what is dropped is
+    recorded in ``ex``."""
+    prow, pcol, pw, inside = taps
+    path = Path(folder) / im.file
+    if not path.is_file():
+        ex["missing"].append(im.file)
+        return None
+    try:
+        pix = read_channel(path, "RGB", (cam.height, cam.width, 3))
+    except FormatError as e:
+        ex["corrupt"][im.file] = e.problem
+        return None
+    values = pix[prow, pcol].astype(np.float64)               # (N, 4, 3) raw pixel values
+    finite = np.all(np.isfinite(values), axis=(1, 2))
+    saturated = finite & np.any(values >= cam.saturation, axis=(1, 2))
+    for key, bad in (("nonfinite", inside & ~finite), ("saturated", inside & saturated)):
+        if bad.any():
+            ex[key][im.file] = int(bad.sum())
+    ok = finite & ~saturated
+    radiance = np.where(ok[:, None], np.einsum("nt,ntc->nc", pw, np.nan_to_num(values)), 0.0)
+    return radiance / im.exposure_s, ok
+
+
+def check_usable(folder, manifest, ex, strict, min_image_fraction):
+    """Raises FormatError where the missing and corrupt images of ``ex`` make the capture
+    unusable (module docstring)."""
     bad = ex["missing"] + list(ex["corrupt"])
     q = len(manifest.images)
     if q == 0:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import fitter.pipeline as pipeline
+import fitter.sample_cache as sample_cache
 from fit_material.main import main
 from microfacet.capture import Manifest
 from microfacet.material import FIT_FLAGS, Material
@@ -84,7 +85,8 @@ def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):
 
     def boom(*a, **k):
         raise AssertionError("samples re-extracted although checkpoints exist")
-    monkeypatch.setattr(pipeline, "extract_samples", boom)
+    monkeypatch.setattr(pipeline, "cached_samples", boom)          # a chunk's samples
+    monkeypatch.setattr(sample_cache, "image_radiance", boom)      # an image read for the cache
     assert _run(args, capsys)[0] == 0                     # all chunks from checkpoints
     np.testing.assert_array_equal(Material.load(out).ndf, first.ndf)
     # other options: the checkpoints are stale and must not be reused

@@ -61,12 +61,12 @@ def _killer(marker, start, stage="fit", every=False):
     chunk ``start`` of ``stage``, after reading its samples and before its checkpoint:
     the first time only (recorded, with the worker's pid, in ``marker``), or ``every``
     time. Other chunks run as usual. A closure, so Dask sends it by value to the workers."""
-    task, extract = engine._task, pipeline.extract_samples
+    task, read = engine._task, pipeline.cached_samples
 
     def kill_once(name, chunk, keep_heap):
         if chunk.stage == stage and chunk.texels.start == start and (every or not marker.exists()):
             if stage != "synthesis":
-                extract(chunk.capture, chunk.manifest, texels=chunk.texels, strict=chunk.strict)
+                read(chunk.samples, chunk.manifest, chunk.texels)
             with open(marker, "a") as f:
                 f.write(f"{os.getpid()}\n")
             os._exit(1)
