@@ -105,13 +105,11 @@ class ChunkJob:
     and write its checkpoint (so it pickles: no closures)."""
 
     stage: str
-    capture: Path
     manifest: Manifest
     texels: slice
     checkpoint: Path
     grid: NDFGrid
     options: dict                        # PartialNDFFit / refit keyword arguments
-    strict: bool
     samples: Path                        # the sample cache (fitter.sample_cache) in the work folder
     completed: Path | None = None        # refit: synthesis's tables (.npy); the chunk reads its rows
 
@@ -160,11 +158,12 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
-def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict, engine=None,
-                progress=True, completed=None):
+def _run_chunks(stage, manifest, work, n, chunk, grid, options, engine=None, progress=True,
+                completed=None):
     """Fit every chunk of texels of ``stage`` that has no checkpoint yet (on ``engine``, a
-    :class:`fitter.engine.ChunkEngine`; default: in this process), then return the concatenated arrays of all chunks and the merged exclusion
-    report. A checkpoint is named by its texel range, so one written with another
+    :class:`fitter.engine.ChunkEngine`; default: in this process) from the sample cache in
+    ``work`` (:func:`fitter.sample_cache.write_sample_cache`), then return the concatenated
+    arrays of all chunks and their merged exclusion reports. A checkpoint is named by its texel range, so one written with another
     ``chunk`` is never mistaken for this one's."""
     from tqdm import tqdm
     def own(a, b):          # a per-texel η map is cut to the chunk's texels
@@ -172,9 +171,9 @@ def _run_chunks(stage, capture, manifest, work, n, chunk, grid, options, strict,
         return {**options, "eta": eta[a:b]} if isinstance(eta, np.ndarray) else options
 
     # absolute: a Dask worker, perhaps on another machine, has its own working directory
-    capture, work = Path(capture).absolute(), Path(work).absolute()
-    chunks = [ChunkJob(stage, capture, manifest, slice(a, min(a + chunk, n)),
-                       work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, own(a, a + chunk), strict,
+    work = Path(work).absolute()
+    chunks = [ChunkJob(stage, manifest, slice(a, min(a + chunk, n)),
+                       work / f"{stage}_{a:09d}_{min(a + chunk, n):09d}.npz", grid, own(a, a + chunk),
                        work / SAMPLES, completed)
               for a in range(0, n, chunk)]
     todo = [c for c in chunks if not c.checkpoint.is_file()]
@@ -387,8 +386,8 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
     n = w * h
 
     def run(stage, completed=None, **extra):
-        return _run_chunks(stage, capture, manifest, work, n, kw["chunk"], grid, {**kw, **extra}, strict,
-                           engine, progress, completed)
+        return _run_chunks(stage, manifest, work, n, kw["chunk"], grid, {**kw, **extra}, engine, progress,
+                           completed)
 
     stats = {}
     read = write_sample_cache(capture, manifest, work / SAMPLES, strict, progress=progress)   # each image once
