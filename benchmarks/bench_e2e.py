@@ -1,0 +1,96 @@
+"""End to end at the paper's scale: ``fit-material fit`` of an 800 × 800-texel capture
+(issue 16's must-show 2): the wall time of the whole fit (sample cache, partial fit,
+synthesis, refit, dictionary output) and the peak memory of all its processes together.
+
+The capture is closed-form (microfacet.reference.write_reference_capture: exact BRDF
+values of a concentric anisotropic GGX, no noise), written once into ``--workdir`` and
+reused by later runs; ``--pixels-per-texel`` sets the image size (1.25: about
+1000 × 720 px at 800², 8.6 MB per EXR).
+
+    .venv/bin/python benchmarks/bench_e2e.py [--size 800] [--lights 20 20] [--jobs 2]
+                                             [--workdir /tmp/bench_e2e] [--pixels-per-texel 1.25]
+
+Memory is sampled every second as the summed resident set of this process and all its
+descendants (the Dask workers), so a peak between two samples can be missed.
+"""
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+from fitter.pipeline import fit_capture
+from microfacet.procedural import tabulate_material
+from microfacet.reference import test_manifest, write_reference_capture
+
+
+def write_capture(folder: Path, size: int, lights, pixels_per_texel: float) -> float:
+    """The closed-form capture (skipped if ``folder`` holds one); seconds taken."""
+    if (folder / "manifest.json").is_file():
+        return 0.0
+    t = time.perf_counter()
+    m = test_manifest(texels=(size, size), lights=lights, pixels_per_texel=pixels_per_texel)
+    mat = tabulate_material("ggx", 0.15, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2, albedo=(0.4, 0.3, 0.2),
+                            texels=(size, size), pattern="concentric")
+    write_reference_capture(folder, m, mat)
+    return time.perf_counter() - t
+
+
+class PeakMemory:
+    """The largest summed RSS of this process and its descendants, sampled every second."""
+
+    def __init__(self):
+        self.peak, self._stop = 0, threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        me = psutil.Process()
+        while not self._stop.wait(1.0):
+            total = 0
+            for p in [me] + me.children(recursive=True):
+                try:
+                    total += p.memory_info().rss
+                except psutil.Error:
+                    pass
+            self.peak = max(self.peak, total)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=800)
+    ap.add_argument("--lights", type=int, nargs=2, default=(20, 20))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--workdir", default="/tmp/bench_e2e")
+    ap.add_argument("--pixels-per-texel", type=float, default=1.25)
+    args = ap.parse_args()
+    root = Path(args.workdir)
+    capture = root / f"capture_{args.size}"
+    wrote = write_capture(capture, args.size, tuple(args.lights), args.pixels_per_texel)
+    print(f"capture: {args.size}² texels, {args.lights[0] * args.lights[1]} images"
+          + (f", written in {wrote:.0f} s" if wrote else ", reused"), flush=True)
+    t = time.perf_counter()
+    with PeakMemory() as mem:
+        r = fit_capture(capture, root / "material", work=root / "work", jobs=args.jobs, progress=True,
+                        restart=True)
+    wall = time.perf_counter() - t
+    n = args.size * args.size
+    print(f"| texels | images | jobs | wall min | texels/s | samples/s | peak GB (all processes) | stages |")
+    print(f"|---|---|---|---|---|---|---|---|")
+    print(f"| {args.size}² | {args.lights[0] * args.lights[1]} | {args.jobs} | {wall / 60:.1f} | {n / wall:.0f} "
+          f"| {n * args.lights[0] * args.lights[1] / wall:.3g} | {mem.peak / 2**30:.2f} "
+          f"| {', '.join(r.material.provenance.get('stages', []))} |")
+
+
+if __name__ == "__main__":
+    main()
