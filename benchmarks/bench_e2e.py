@@ -7,8 +7,10 @@ values of a concentric anisotropic GGX, no noise), written once into ``--workdir
 reused by later runs; ``--pixels-per-texel`` sets the image size (1.25: about
 1000 × 720 px at 800², 8.6 MB per EXR).
 
-    .venv/bin/python benchmarks/bench_e2e.py [--size 800] [--lights 20 20] [--jobs 2]
+    .venv/bin/python benchmarks/bench_e2e.py [--size 800] [--lights 20 20] [--jobs 2] [--lobes auto]
                                              [--workdir /tmp/bench_e2e] [--pixels-per-texel 1.25]
+
+``--lobes`` is the fit's prior (``fit --lobes``; "auto", the CLI's default, or 1 or 2).
 
 Memory is sampled every second as the summed resident set of this process and all its
 descendants (the Dask workers), so a peak between two samples can be missed.
@@ -73,6 +75,7 @@ def main():
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--workdir", default="/tmp/bench_e2e")
     ap.add_argument("--pixels-per-texel", type=float, default=1.25)
+    ap.add_argument("--lobes", default="auto", type=lambda v: v if v == "auto" else int(v))
     args = ap.parse_args()
     root = Path(args.workdir)
     capture = root / f"capture_{args.size}"
@@ -81,8 +84,8 @@ def main():
           + (f", written in {wrote:.0f} s" if wrote else ", reused"), flush=True)
     t = time.perf_counter()
     with PeakMemory() as mem:
-        r = fit_capture(capture, root / "material", work=root / "work", jobs=args.jobs, progress=True,
-                        restart=True)
+        r = fit_capture(capture, root / "material", work=root / "work", jobs=args.jobs, lobes=args.lobes,
+                        progress=True, restart=True)
     wall = time.perf_counter() - t
     n = args.size * args.size
     print(f"| texels | images | jobs | wall min | texels/s | samples/s | peak GB (all processes) | stages |")
