@@ -53,7 +53,7 @@ from .eta_pool import pool_over_materials
 from .partial import PartialNDFFit, refit
 from .quality import bounded_parameters, flag_counts
 from .sample_cache import cached_samples, write_sample_cache
-from .samples import merge_exclusions, summarize_exclusions
+from .samples import summarize_exclusions
 
 #: The sample cache's folder in the work folder (:mod:`fitter.sample_cache`).
 SAMPLES = "samples"
@@ -126,8 +126,7 @@ def _fit_chunk(c: ChunkJob) -> Path:
     with threadpool_limits(limits=1):
         fit = (PartialNDFFit(c.grid, **c.options).fit(samples) if c.completed is None
                else refit(samples, _completed_rows(c), c.grid, **c.options))
-    write_npz_atomic(c.checkpoint, **{k: getattr(fit, f"{k}_") for k in _ARRAYS},
-                     exclusions=np.array(json.dumps(samples.exclusions)))
+    write_npz_atomic(c.checkpoint, **{k: getattr(fit, f"{k}_") for k in _ARRAYS})
     return c.checkpoint
 
 
@@ -163,8 +162,8 @@ def _run_chunks(stage, manifest, work, n, chunk, grid, options, engine=None, pro
     """Fit every chunk of texels of ``stage`` that has no checkpoint yet (on ``engine``, a
     :class:`fitter.engine.ChunkEngine`; default: in this process) from the sample cache in
     ``work`` (:func:`fitter.sample_cache.write_sample_cache`), then return the concatenated
-    arrays of all chunks and their merged exclusion reports. A checkpoint is named by its texel range, so one written with another
-    ``chunk`` is never mistaken for this one's."""
+    arrays of all chunks. A checkpoint is named by its texel range, so one written with
+    another ``chunk`` is never mistaken for this one's."""
     from tqdm import tqdm
     def own(a, b):          # a per-texel η map is cut to the chunk's texels
         eta = options.get("eta")
@@ -192,8 +191,8 @@ _MAPPED = ("tables", "observed")
 
 def _gather(stage, chunks, work, n):
     """The stage's result from its checkpoints, chunk by chunk: tables and masks as
-    memory maps in ``work``, the rest in memory; and the merged exclusion report."""
-    out, small, hist, exclusions = {}, {k: [] for k in _ARRAYS if k not in _MAPPED + ("history",)}, [], {}
+    memory maps in ``work``, the rest in memory."""
+    out, small, hist = {}, {k: [] for k in _ARRAYS if k not in _MAPPED + ("history",)}, []
     for c in chunks:
         with np.load(c.checkpoint, allow_pickle=False) as z:
             for k in _MAPPED:
@@ -205,11 +204,10 @@ def _gather(stage, chunks, work, n):
             for k in small:
                 small[k].append(z[k])
             hist.append(z["history"])
-            exclusions = merge_exclusions(exclusions, json.loads(str(z["exclusions"])))
     out.update({k: np.concatenate(v) for k, v in small.items()})
     m = max(len(h) for h in hist)
     out["history"] = np.mean([np.pad(h, (0, m - len(h))) for h in hist], axis=0)
-    return out, exclusions
+    return out
 
 
 @dataclass
@@ -390,13 +388,13 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
                            completed)
 
     stats = {}
-    read = write_sample_cache(capture, manifest, work / SAMPLES, strict, progress=progress)   # each image once
+    # every image read once; its exclusion report is the capture's
+    exclusions = write_sample_cache(capture, manifest, work / SAMPLES, strict, progress=progress)
     if options["pool_eta"]:
-        search, _ = run("eta-search", eta_misfit=True, lobe_fallback=False)   # only its misfits count
+        search = run("eta-search", eta_misfit=True, lobe_fallback=False)   # only its misfits count
         kw["eta"], clusters = pool_over_materials(search, options["eta_clusters"])
         stats["pooled_eta"] = options["pooled_eta"] = clusters
-    first, _ = run("fit")
-    exclusions = read            # the cache's report: the chunks' own are empty
+    first = run("fit")
     stats["iterations"] = len(first["history"])
     partial = _material(grid, first, _texel_maps(first, w, h), w, h,
                         provenance={"stage": "partial", "capture": str(capture)})
@@ -409,7 +407,7 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
         confidence = result.confidence
         stats["synthesis"] = result.stats
-        res, _ = run("refit", _tables_file(result.tables, work / "synthesis" / "tables.npy", n, grid))
+        res = run("refit", _tables_file(result.tables, work / "synthesis" / "tables.npy", n, grid))
         stages += ["synthesis", "refit"]
     maps = _texel_maps(res, w, h, confidence)
     provenance = {

@@ -1,5 +1,5 @@
 """Every texel's BRDF samples, read once from the capture into the work folder
-(docs/fitting.md, "The sample cache").
+(docs/fitting.md, "Resuming: the work folder", the sample cache).
 
 :func:`fitter.samples.extract_samples` reads every image whole for the texels it is
 asked for, so a fit in chunks decodes each image once per chunk and stage: at the
@@ -36,7 +36,7 @@ def _cameras(manifest: Manifest):
     of :func:`fitter.samples.join_samples`."""
     q0 = 0
     for k in range(manifest.n_cameras):
-        m = camera_manifest(manifest, k if manifest.n_cameras > 1 else None)
+        m = camera_manifest(manifest, k)
         yield q0, m
         q0 += len(m.images)
 
