@@ -257,12 +257,14 @@ def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int =
         pair = b2
     else:
         two = counts == 2
-        b1, r1 = np.zeros((n, 1, 6)), np.zeros(n)
-        b2, r2 = np.zeros((n, 2, 6)), np.zeros(n)
-        if np.any(~two):
-            b1[~two], r1[~two] = part(~two, 1)
-        if np.any(two):
-            b2[two], r2[two] = part(two, 2)
+        fits = {1: (np.zeros((n, 1, 6)), np.zeros(n)), 2: (np.zeros((n, 2, 6)), np.zeros(n))}
+        for k, sel in ((1, ~two), (2, two)):
+            if sel.any():
+                # all texels alike: the whole chunk, so no copies of its (Q, N, 6)
+                # features in each of the round's many prior fits
+                sel = slice(None) if sel.all() else sel
+                fits[k][0][sel], fits[k][1][sel] = part(sel, k)
+        (b1, r1), (b2, r2) = fits[1], fits[2]
         pair = None
     beta = np.where(two[:, None, None], b2,
                     np.concatenate([b1, np.broadcast_to(NO_LOBE, (n, 1, 6))], 1))
