@@ -24,6 +24,7 @@ from pathlib import Path
 
 import psutil
 
+from fitter.heap import keep_freed_memory
 from fitter.pipeline import fit_capture
 from microfacet.procedural import tabulate_material
 from microfacet.reference import test_manifest, write_reference_capture
@@ -77,6 +78,7 @@ def main():
     ap.add_argument("--pixels-per-texel", type=float, default=1.25)
     ap.add_argument("--lobes", default="auto", type=lambda v: v if v == "auto" else int(v))
     args = ap.parse_args()
+    keep_freed_memory()           # as fit-material does (fitter.heap); its workers follow
     root = Path(args.workdir)
     capture = root / f"capture_{args.size}"
     wrote = write_capture(capture, args.size, tuple(args.lights), args.pixels_per_texel)

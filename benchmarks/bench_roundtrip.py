@@ -4,7 +4,11 @@ the fit and the baselines; prints the PSNR table (held-out lights and novel view
 method) and the wall time, and writes each report under OUT/<name>/.
 
     .venv/bin/python benchmarks/bench_roundtrip.py [--out out/bench_roundtrip] [--texels 32 32]
-        [--rig FILE] [--second-camera ELEV_DEG[,AZIMUTH_DEG]] [--no-lobe-fallback]
+        [--rig FILE] [--second-camera ELEV_DEG[,AZIMUTH_DEG]] [--no-lobe-fallback] [--reciprocal]
+
+``--reciprocal`` renders each RGL material through Mitsuba's ``reciprocal`` wrapper
+(mitsuba_plugin.reciprocal: ½ (f(i, o) + f(o, i))) everywhere, the rig's capture and the
+novel views alike: the closest reciprocal material, which a reciprocal model can match.
 """
 from __future__ import annotations
 
@@ -31,6 +35,15 @@ def _second_camera(text: str) -> dict:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def _reciprocal_xml(bsdf: Path, out: Path) -> Path:
+    """A Mitsuba XML ground truth: the measured file ``bsdf`` inside ``reciprocal``."""
+    out.mkdir(parents=True, exist_ok=True)
+    xml = out / f"{bsdf.stem}.xml"
+    xml.write_text(f'<bsdf version="3.0.0" type="reciprocal">\n  <bsdf type="measured">\n'
+                   f'    <string name="filename" value="{bsdf.resolve()}"/>\n  </bsdf>\n</bsdf>\n')
+    return xml
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_roundtrip"))
@@ -49,12 +62,15 @@ def main(argv=None) -> int:
     ap.add_argument("--second-camera", type=_second_camera, default=None, metavar="ELEV_DEG[,AZIMUTH_DEG]",
                     help="add a second camera to the rig's: a copy of the primary one at this elevation "
                          "(and azimuth), same distance and size")
+    ap.add_argument("--reciprocal", action="store_true",
+                    help="the RGL materials made reciprocal, ½ (f(i, o) + f(o, i)) (docs/roundtrip.md)")
     args = ap.parse_args(argv)
     keep_freed_memory()           # as fit-material does (fitter.heap)
 
     cases = [("default", str(DEFAULT_GT))]
     if RGL_DIR.is_dir():
-        cases += [(p.stem, str(p)) for p in sorted(RGL_DIR.glob("*.bsdf"))]
+        cases += [(p.stem, str(_reciprocal_xml(p, Path(args.out)) if args.reciprocal else p))
+                  for p in sorted(RGL_DIR.glob("*.bsdf"))]
     else:
         print(f"skipping the RGL materials: {RGL_DIR} is absent")
     if args.only:

@@ -49,6 +49,20 @@ class SchedulerUnreachable(RuntimeError):
 _ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
 
 
+def _worker_environ() -> dict:
+    """Dask's environment for the processes its nannies spawn, less MALLOC_TRIM_THRESHOLD_.
+    Any fixed trim threshold turns off glibc's adaptive mmap threshold, so every large
+    temporary of the fit is mapped afresh and page-faulted in: a local worker fitted at
+    half the speed of the client's process (60 against 125 texels/s on one 1024-texel
+    chunk of the 800² benchmark capture), unless the task keeps freed memory
+    (:mod:`fitter.heap`). Without it a worker's malloc behaves as the client's."""
+    import dask
+
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return env
+
+
 def resolve(task: str):
     """The function named ``task`` ("module:function"), imported in this process."""
     import importlib
@@ -92,6 +106,7 @@ def make_client(jobs: int = 1, scheduler: str | None = None, *, timeout: str | N
     SchedulerUnreachable
         No scheduler answered at ``scheduler`` within ``timeout``.
     """
+    import dask
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
@@ -105,8 +120,9 @@ def make_client(jobs: int = 1, scheduler: str | None = None, *, timeout: str | N
         # memory_limit 0: no nanny pausing or killing a worker for its chunk's memory (the
         # chunk size sets it, as with one process); dashboard on a free port, not 8787,
         # so that two runs on one machine do not collide
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, memory_limit=0,
-                               dashboard_address=":0", env=_ONE_THREAD)
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": _worker_environ()}):
+            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, memory_limit=0,
+                                   dashboard_address=":0", env=_ONE_THREAD)
         client = Client(cluster)
         client._fitter_cluster = cluster      # closed with the client (ChunkEngine.close)
     return client

@@ -5,8 +5,9 @@ Importing this package
 1. points Dr.Jit at a libLLVM it accepts (``DRJIT_LIBLLVM_PATH``), unless already set;
 2. selects a JIT variant unless one is already selected: ``llvm_ad_rgb`` by default,
    or the variant named by ``MICROFACET_VARIANT`` (for example ``cuda_ad_rgb``);
-3. registers ``tabulated_microfacet`` (and ``ward``, the analytic baseline of
-   :mod:`fitter.baselines`) for that variant.
+3. registers ``tabulated_microfacet``, ``ward`` (the analytic baseline of
+   :mod:`fitter.baselines`) and ``reciprocal`` (the reciprocal part of a nested
+   BSDF: :mod:`.reciprocal`) for that variant.
 
 Call :func:`set_variant` to switch variants later; it re-registers the plugin.
 """
@@ -44,9 +45,9 @@ def set_variant(name: str | None = None) -> str:
         raise RuntimeError(llvm._advice())
     mi.set_variant(name)
     # The BSDF classes derive from this variant's mi.BSDF: (re)define them now, the
-    # shared base first, then tabulated_microfacet and the Ward baseline.
+    # shared base first, then tabulated_microfacet, the Ward baseline and ``reciprocal``.
     _reload("texel_bsdf")
-    for module in ("bsdf", "ward"):
+    for module in ("bsdf", "ward", "reciprocal"):
         _reload(module).register()
     return name
 

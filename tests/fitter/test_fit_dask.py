@@ -210,3 +210,16 @@ def test_the_dashboard_is_served(cluster):
     c, client = cluster
     with urllib.request.urlopen(client.dashboard_link, timeout=30) as r:
         assert r.status == 200 and b"Dask" in r.read()
+
+
+def test_local_workers_keep_glibc_adaptive_malloc():
+    """``-j N``'s workers have no MALLOC_TRIM_THRESHOLD_ (dask's nannies set one, which
+    halves the fit's speed: fitter.engine._worker_environ) and single-threaded BLAS."""
+    client = engine.make_client(jobs=2)
+    try:
+        env = client.run(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OPENBLAS_NUM_THREADS")})
+    finally:
+        engine.close_client(client)
+    assert len(env) == 2
+    assert all(e == {"MALLOC_TRIM_THRESHOLD_": None, "OPENBLAS_NUM_THREADS": "1"} for e in env.values()), env
+    assert dask.config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"] == 65536  # restored
