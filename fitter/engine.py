@@ -49,20 +49,6 @@ class SchedulerUnreachable(RuntimeError):
 _ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
 
 
-def _worker_environ() -> dict:
-    """Dask's environment for the processes its nannies spawn, less MALLOC_TRIM_THRESHOLD_.
-    Any fixed trim threshold turns off glibc's adaptive mmap threshold, so every large
-    temporary of the fit is mapped afresh and page-faulted in: a local worker fitted at
-    half the speed of the client's process (60 against 125 texels/s on one 1024-texel
-    chunk of the 800² benchmark capture), unless the task keeps freed memory
-    (:mod:`fitter.heap`). Without it a worker's malloc behaves as the client's."""
-    import dask
-
-    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
-    env.pop("MALLOC_TRIM_THRESHOLD_", None)
-    return env
-
-
 def resolve(task: str):
     """The function named ``task`` ("module:function"), imported in this process."""
     import importlib
@@ -71,15 +57,18 @@ def resolve(task: str):
     return getattr(importlib.import_module(module), name)
 
 
-def _task(task: str, chunk, keep_heap: bool):
+def _task(task: str, chunk):
     """The function named ``task`` (:func:`resolve`; ``fitter.pipeline:_fit_chunk``,
     ``fitter.synthesis_texels:fill_chunk``) on ``chunk``, on a worker: the checkpoint's
-    path. By name, so that the worker runs its own import of it. Freed memory is kept as
-    in the client's process (:mod:`fitter.heap`; idempotent), set per task rather than
-    per worker so that it holds on any cluster's workers, however they were started;
-    BLAS is single-threaded inside each chunk function, as in the client's process."""
-    if keep_heap:
-        heap.keep_freed_memory()
+    path. By name, so that the worker runs its own import of it. Freed memory is kept
+    (:mod:`fitter.heap`; idempotent), set per task rather than per worker so that it
+    holds on any cluster's workers, however they were started, and whatever the sending
+    process does: Dask's nannies give their workers ``MALLOC_TRIM_THRESHOLD_`` (and leave
+    it in the sending process's environment for every later worker), which turns
+    glibc's adaptive mmap threshold off, and such a worker fitted at half the speed of a
+    plain process (60 against 125 texels/s, docs/benchmarks.md). BLAS is single-threaded
+    inside each chunk function, as in the client's process."""
+    heap.keep_freed_memory()
     return resolve(task)(chunk)
 
 
@@ -106,7 +95,6 @@ def make_client(jobs: int = 1, scheduler: str | None = None, *, timeout: str | N
     SchedulerUnreachable
         No scheduler answered at ``scheduler`` within ``timeout``.
     """
-    import dask
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
@@ -120,9 +108,8 @@ def make_client(jobs: int = 1, scheduler: str | None = None, *, timeout: str | N
         # memory_limit 0: no nanny pausing or killing a worker for its chunk's memory (the
         # chunk size sets it, as with one process); dashboard on a free port, not 8787,
         # so that two runs on one machine do not collide
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": _worker_environ()}):
-            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, memory_limit=0,
-                                   dashboard_address=":0", env=_ONE_THREAD)
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, memory_limit=0,
+                               dashboard_address=":0", env=_ONE_THREAD)
         client = Client(cluster)
         client._fitter_cluster = cluster      # closed with the client (ChunkEngine.close)
     return client
@@ -167,7 +154,7 @@ def run_chunks(client, chunks, bar, task: str, *, jobs: int | None = None) -> No
     # a key per submission (the dashboard shows the stage and texel range): a rerun's chunk
     # is a new task even if the cluster still knows an old one of the same range
     run = uuid.uuid4().hex[:8]
-    futures = [client.submit(_task, task, c, heap.is_kept(), retries=RETRIES, pure=False,
+    futures = [client.submit(_task, task, c, retries=RETRIES, pure=False,
                              key=f"{c.stage}-{c.texels.start:09d}-{c.texels.stop:09d}-{run}") for c in chunks]
     try:
         # on this client's loop: as_completed defaults to the process's default client,

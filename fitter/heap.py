@@ -8,7 +8,8 @@ so every iteration page-faults its memory in again. In ``benchmarks/bench_fit.py
 Raising the mmap threshold and never trimming the heap keeps those blocks for reuse:
 65.7 instead of 46.8 texels/s, for about 5 % more peak resident memory. The setting
 belongs to one process: the Dask workers of :mod:`fitter.engine` (``--jobs``,
-``--scheduler``) repeat it where the process that sends them chunks has it (:func:`is_kept`).
+``--scheduler``) apply it in every chunk they run, whatever the sending process does
+(their nannies' ``MALLOC_TRIM_THRESHOLD_`` would otherwise halve their speed).
 """
 from __future__ import annotations
 

@@ -63,14 +63,14 @@ def _killer(marker, start, stage="fit", every=False):
     time. Other chunks run as usual. A closure, so Dask sends it by value to the workers."""
     task, read = engine._task, pipeline.cached_samples
 
-    def kill_once(name, chunk, keep_heap):
+    def kill_once(name, chunk):
         if chunk.stage == stage and chunk.texels.start == start and (every or not marker.exists()):
             if stage != "synthesis":
                 read(chunk.samples, chunk.manifest, chunk.texels)
             with open(marker, "a") as f:
                 f.write(f"{os.getpid()}\n")
             os._exit(1)
-        return task(name, chunk, keep_heap)
+        return task(name, chunk)
     return kill_once
 
 
@@ -212,14 +212,18 @@ def test_the_dashboard_is_served(cluster):
         assert r.status == 200 and b"Dask" in r.read()
 
 
-def test_local_workers_keep_glibc_adaptive_malloc():
-    """``-j N``'s workers have no MALLOC_TRIM_THRESHOLD_ (dask's nannies set one, which
-    halves the fit's speed: fitter.engine._worker_environ) and single-threaded BLAS."""
-    client = engine.make_client(jobs=2)
-    try:
-        env = client.run(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OPENBLAS_NUM_THREADS")})
-    finally:
-        engine.close_client(client)
-    assert len(env) == 2
-    assert all(e == {"MALLOC_TRIM_THRESHOLD_": None, "OPENBLAS_NUM_THREADS": "1"} for e in env.values()), env
-    assert dask.config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"] == 65536  # restored
+
+
+def test_workers_keep_freed_memory():
+    """Every task keeps freed memory in its worker (fitter.heap), whatever the sending
+    process does and whatever the nanny's MALLOC_TRIM_THRESHOLD_ (which halves the
+    fit's speed: fitter.engine._task)."""
+    def kept():
+        from fitter import heap
+        return heap.is_kept()
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=0,
+                      dashboard_address=":0") as c, Client(c) as client:
+        assert not any(client.run(kept).values())
+        assert client.submit(engine._task, "builtins:len", [1, 2], pure=False).result() == 2
+        assert all(client.run(kept).values())
