@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 from fitter.heap import keep_freed_memory  # noqa: E402
 from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_RIG_FILE, DEMO_TEXELS, FIT, RGL_DIR,  # noqa: E402
                                        RoundTripConfig, cameras_adding, parse_second_camera)
-from material_roundtrip.report import format_table, noise_floor_line  # noqa: E402
+from material_roundtrip.report import format_table, noise_floor_line, reciprocity_line  # noqa: E402
 from material_roundtrip.run import run_roundtrip  # noqa: E402
 
 
@@ -94,10 +94,12 @@ def main(argv=None) -> int:
                          "held_out_per_camera": {c: {n: v["psnr"] for n, v in mm.items()}
                                                  for c, mm in s.get("held_out_lights_per_camera", {}).items()},
                          "views_noise_floor": {k: v["psnr"] for k, v in s.get("views_noise_floor", {}).items()},
-                         "ndf_errors": s.get("ndf_errors"), "timings_s": s["timings_s"]}
+                         "ndf_errors": s.get("ndf_errors"), "timings_s": s["timings_s"],
+                         "ground_truth_reciprocity": s.get("ground_truth_reciprocity")}
         print(f"\n== {name} ({gt}), {wall:.0f} s")
         print(format_table(s["psnr_table"]))
         print(noise_floor_line(s))
+        print(reciprocity_line(s))
         if "held_out_lights_per_camera" in s:
             print("held-out lights per camera (dB):")
             print(format_table({f"{c}: {n}": {"held-out lights": v["psnr"]}

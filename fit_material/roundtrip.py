@@ -15,7 +15,7 @@ import click
 
 from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_RIG_FILE, DEMO_TEXELS, RoundTripConfig,
                                        cameras_adding, parse_second_camera)
-from material_roundtrip.report import format_table, noise_floor_line
+from material_roundtrip.report import format_table, noise_floor_line, reciprocity_line
 from material_roundtrip.run import run_roundtrip
 
 from .options import lobes_option
@@ -89,8 +89,9 @@ def _run(gt, out, config: RoundTripConfig) -> dict:
     click.echo("")
     click.echo(f"PSNR (dB) against the ground truth ({summary['ground_truth_name']}):")
     click.echo(format_table(summary["psnr_table"]))
-    if noise_floor_line(summary):
-        click.echo(noise_floor_line(summary))
+    for line in (noise_floor_line(summary), reciprocity_line(summary)):
+        if line:
+            click.echo(line)
     if "export" in summary:
         from material_roundtrip.export_stage import export_table
         click.echo("")

@@ -12,6 +12,7 @@ import numpy as np
 
 from microfacet.errors import FormatError
 from microfacet.material import Material
+from microfacet.ops import LUMINANCE
 from microfacet.reference import material_brdf_fn
 
 
@@ -43,6 +44,41 @@ class GroundTruth:
         if self._loaded is None:
             self._loaded = load_mitsuba_bsdf(self.mitsuba)     # e.g. an RGL file, once
         return mitsuba_brdf(self._loaded, wi, wo)
+
+
+#: The bands of :func:`reciprocity`: the polar angle of the second direction (degrees);
+#: the first is within 60° of the normal, where the rig's cameras and most lights are.
+RECIPROCITY_BANDS = ((0.0, 60.0), (60.0, 75.0), (75.0, 89.0))
+
+
+def reciprocity(gt: GroundTruth, pairs: int = 20000, seed: int = 0) -> dict:
+    """How far the ground truth is from reciprocal, at its centre texel: for random pairs
+    of a direction a within 60° of the normal and b in each band of RECIPROCITY_BANDS,
+    the median of |f(a, b) − f(b, a)| / (f(a, b) + f(b, a)) (luminance; f(light, camera))
+    and the median of f(a, b) / f(b, a), the camera in the band over the light there.
+    Every model fitted here is reciprocal, so a view from the band is predicted from the
+    swapped configuration, which the rig may have seen (docs/roundtrip.md, "The measured
+    materials are not reciprocal")."""
+    rng = np.random.default_rng(seed)
+    w, h = (gt.material.width, gt.material.height) if gt.material is not None else (1, 1)
+    rows, cols = np.full(pairs, h // 2), np.full(pairs, w // 2)
+
+    def directions(lo, hi):
+        c = rng.uniform(np.cos(np.radians(hi)), np.cos(np.radians(lo)), pairs)
+        p = rng.uniform(0.0, 2.0 * np.pi, pairs)
+        s = np.sqrt(1.0 - c * c)
+        return np.stack([s * np.cos(p), s * np.sin(p), c], -1)
+
+    out = {}
+    for lo, hi in RECIPROCITY_BANDS:
+        a, b = directions(0.0, 60.0), directions(lo, hi)
+        f_ab = gt.brdf(rows, cols, a[None], b)[0] @ LUMINANCE     # light a, camera b
+        f_ba = gt.brdf(rows, cols, b[None], a)[0] @ LUMINANCE
+        both = (f_ab > 0) & (f_ba > 0)
+        out[f"{lo:.0f}-{hi:.0f}"] = {
+            "asymmetry": float(np.median(np.abs(f_ab - f_ba) / np.maximum(f_ab + f_ba, 1e-300))),
+            "camera_over_light": float(np.median(f_ab[both] / f_ba[both])) if both.any() else float("nan")}
+    return out
 
 
 def load_mitsuba_bsdf(bsdf):

@@ -96,6 +96,17 @@ def noise_floor_line(summary: dict) -> str:
             f"reference): " + ", ".join(f"{k} {v['psnr']:.1f}" for k, v in floor.items()))
 
 
+def reciprocity_line(summary: dict) -> str:
+    """The ground truth's reciprocity (:func:`.ground_truth.reciprocity`) as one line of
+    text; empty where the summary has none."""
+    rec = summary.get("ground_truth_reciprocity")
+    if not rec:
+        return ""
+    return ("ground truth's reciprocity, one direction within 60° and the other in each band: median "
+            "|f(i,o) − f(o,i)| / (f(i,o) + f(o,i)), and camera-in-band over light-in-band: "
+            + "; ".join(f"{k}°: {v['asymmetry']:.3f}, {v['camera_over_light']:.2f}" for k, v in rec.items()))
+
+
 def format_table(table: dict) -> str:
     """The summary table as aligned text (methods as rows)."""
     cols = list(dict.fromkeys(c for r in table.values() for c in r))
@@ -147,6 +158,11 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
              f"{summary['texels'][0]}×{summary['texels'][1]} texels; {summary['lights']['fit']} lights fitted, "
              f"{summary['lights']['held_out']} held out{cams}. PSNR in dB (peak = the ground truth's maximum); "
              f"best per column: {', '.join(f'{c}: {b}' for c, b in best.items())}.</p>")
+    if reciprocity_line(summary):
+        line = html.escape(reciprocity_line(summary))
+        intro += (f"<p>{line[0].upper() + line[1:]}. Every method is reciprocal, so "
+                  f"views from where the ground truth is not are predicted from the swapped "
+                  f"configuration.</p>")
     sections = [("Summary: PSNR (dB) against the ground truth", intro + html_table(table, cols)
                  , figures.get("psnr", []))]
     held = summary["held_out_lights"]

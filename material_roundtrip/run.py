@@ -41,7 +41,7 @@ from .compare import (brdf_slices, camera_label, chosen_texels, compare_lights, 
                       ndf_rows, per_camera_metrics, subsample)
 from .config import FIT, GT, LABELS, RoundTripConfig
 from .export_stage import export_stage
-from .ground_truth import GroundTruth, load_ground_truth
+from .ground_truth import GroundTruth, load_ground_truth, reciprocity
 from .metrics import image_metrics
 from .report import psnr_table, write_report
 
@@ -217,9 +217,10 @@ def figures_stage(gt: GroundTruth, fit: Material, partial: Material, baselines: 
 
 
 def material_summary(gt: GroundTruth, fit: Material, partial: Material) -> dict:
-    """NDF errors (tabulated ground truths), coverage, the fitted η's spread, the
-    dictionary's size and error, and what the fit could not determine (its flags)."""
-    out = {}
+    """The ground truth's reciprocity (:func:`.ground_truth.reciprocity`), NDF errors
+    (tabulated ground truths), coverage, the fitted η's spread, the dictionary's size and
+    error, and what the fit could not determine (its flags)."""
+    out = {"ground_truth_reciprocity": reciprocity(gt)}
     if gt.material is not None:
         out["ndf_errors"] = ndf_errors(gt.material, fit, partial)
     out["coverage_mean"] = float(np.mean(fit.coverage))

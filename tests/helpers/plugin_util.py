@@ -72,3 +72,49 @@ def kernel_hashes(fn) -> set:
     hist = dr.kernel_history([dr.KernelType.JIT])
     dr.set_flag(dr.JitFlag.KernelHistory, False)
     return {k["hash"] for k in hist}
+
+
+#: The non-reciprocal test BSDF's f(i, o) = (C0 + C1 cos θ_o) / π (o the light).
+CAMERA_WEIGHTED_C0, CAMERA_WEIGHTED_C1 = 0.2, 0.6
+
+
+class _CameraWeighted(mi.BSDF):
+    """f(i, o) = (C0 + C1 cos θ_o) / π (o the light direction ``wo``), cosine-sampled:
+    not reciprocal."""
+
+    def __init__(self, props):
+        mi.BSDF.__init__(self, props)
+        self.m_components = [mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide]
+        self.m_flags = self.m_components[0]
+
+    def _f(self, si, wo):
+        cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
+        return dr.select((cos_i > 0) & (cos_o > 0),
+                         (CAMERA_WEIGHTED_C0 + CAMERA_WEIGHTED_C1 * cos_o) / dr.pi, 0.0)
+
+    def eval(self, ctx, si, wo, active=True):
+        return mi.Color3f(self._f(si, wo) * dr.maximum(mi.Frame3f.cos_theta(wo), 0.0))
+
+    def pdf(self, ctx, si, wo, active=True):
+        return mi.warp.square_to_cosine_hemisphere_pdf(wo)
+
+    def eval_pdf(self, ctx, si, wo, active=True):
+        return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        bs = dr.zeros(mi.BSDFSample3f)
+        bs.wo = mi.warp.square_to_cosine_hemisphere(sample2)
+        bs.pdf = mi.warp.square_to_cosine_hemisphere_pdf(bs.wo)
+        bs.eta = 1.0
+        bs.sampled_type = +mi.BSDFFlags.DiffuseReflection
+        return bs, mi.Color3f(self._f(si, bs.wo) * dr.pi)      # f cos / pdf
+
+    def to_string(self):
+        return "CameraWeighted"
+
+
+def camera_weighted_bsdf() -> dict:
+    """The non-reciprocal test BSDF registered (``test_camera_weighted``) for the current
+    variant; its dictionary."""
+    mi.register_bsdf("test_camera_weighted", lambda props: _CameraWeighted(props))
+    return {"type": "test_camera_weighted"}

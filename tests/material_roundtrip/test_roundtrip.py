@@ -12,7 +12,7 @@ from fit_material.main import cli, main
 from material_roundtrip.novel_views import scene_xml, write_scene_assets
 from material_roundtrip.capture import closed_form_capture, mitsuba_capture, rig_manifest, split_lights
 from material_roundtrip.config import DEFAULT_GT, FIT, RoundTripConfig
-from material_roundtrip.ground_truth import GroundTruth, load_ground_truth, mitsuba_brdf
+from material_roundtrip.ground_truth import GroundTruth, load_ground_truth, mitsuba_brdf, reciprocity
 from material_roundtrip.run import run_roundtrip
 from material_roundtrip.config import DEMO_RIG
 from fitter.samples import extract_samples
@@ -54,6 +54,22 @@ def test_mitsuba_brdf_conventions():
                      wi / np.linalg.norm(wi, axis=-1, keepdims=True), wo)
     assert np.allclose(f[0, 0], np.array([0.2, 0.4, 0.6]) / np.pi, rtol=1e-5)
     assert np.allclose(f[0, 1], 0.0)
+
+
+def test_reciprocity_of_ground_truths():
+    """:func:`reciprocity`: a reciprocal Mitsuba BSDF measures 0; the non-reciprocal test
+    BSDF, f = (C0 + C1 cos θ_light) / π, its closed-form asymmetry and ratio."""
+    import mitsuba as mi
+    from plugin_util import CAMERA_WEIGHTED_C0 as c0, CAMERA_WEIGHTED_C1 as c1, camera_weighted_bsdf
+
+    conductor = GroundTruth("gtr", "", mitsuba={"type": "roughconductor", "alpha": 0.3})
+    assert all(v["asymmetry"] < 1e-5 and abs(v["camera_over_light"] - 1) < 1e-5
+               for v in reciprocity(conductor, pairs=4000).values())
+    rec = reciprocity(GroundTruth("cw", "", mitsuba=mi.load_dict(camera_weighted_bsdf())), pairs=4000)
+    # camera in the band at θ_b over the light there: (c0 + c1 cos θ_a) / (c0 + c1 cos θ_b) > 1
+    assert rec["75-89"]["camera_over_light"] > rec["60-75"]["camera_over_light"] > 1.2
+    assert 0.1 < rec["75-89"]["asymmetry"] < (c1 / (2 * c0 + c1))
+    assert rec["0-60"]["asymmetry"] < rec["60-75"]["asymmetry"] < rec["75-89"]["asymmetry"]
 
 
 def test_closed_form_capture_of_a_mitsuba_bsdf_equals_the_rig_render(tmp_path):
@@ -117,6 +133,9 @@ def test_roundtrip_command_on_a_synthetic_satin(tmp_path):
         assert (out / png).stat().st_size > 5000 and png in html
     assert (out / "scenes" / "sphere_point_tabulated.xml").is_file()
     assert rep["ndf_errors"]["observed_bins"] < 0.1
+    # an in-model ground truth is reciprocal; the report says so
+    assert all(v["asymmetry"] < 1e-3 for v in rep["ground_truth_reciprocity"].values())
+    assert "reciprocity" in res.output and "reciprocity" in html
     slices = rep["brdf_slices"]
     assert set(slices["mirror"]) == {"ground truth", FIT, "Ward iso", "Ward aniso", "GGX aniso"}
     assert set(slices["plane_of_incidence"]) == {"20", "45", "70"}

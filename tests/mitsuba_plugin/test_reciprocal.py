@@ -1,54 +1,18 @@
 """The ``reciprocal`` wrapper (mitsuba_plugin.reciprocal): ½ (f(i, o) + f(o, i)) of a
 nested BSDF, checked on a reciprocal BSDF (unchanged), on a non-reciprocal one (made
 symmetric) and by its sampling weights against the closed-form albedo."""
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
 
-from plugin_util import make_si, to_vec
-
-#: the test BSDF's f(i, o) = (C0 + C1 cos θ_o) / π: not reciprocal
-C0, C1 = 0.2, 0.6
-
-
-class _CameraWeighted(mi.BSDF):
-    """f(i, o) = (C0 + C1 cos θ_o) / π (o the light direction ``wo``), cosine-sampled."""
-
-    def __init__(self, props):
-        mi.BSDF.__init__(self, props)
-        self.m_components = [mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide]
-        self.m_flags = self.m_components[0]
-
-    def _f(self, si, wo):
-        cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
-        return dr.select((cos_i > 0) & (cos_o > 0), (C0 + C1 * cos_o) / dr.pi, 0.0)
-
-    def eval(self, ctx, si, wo, active=True):
-        return mi.Color3f(self._f(si, wo) * dr.maximum(mi.Frame3f.cos_theta(wo), 0.0))
-
-    def pdf(self, ctx, si, wo, active=True):
-        return mi.warp.square_to_cosine_hemisphere_pdf(wo)
-
-    def eval_pdf(self, ctx, si, wo, active=True):
-        return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
-
-    def sample(self, ctx, si, sample1, sample2, active=True):
-        bs = dr.zeros(mi.BSDFSample3f)
-        bs.wo = mi.warp.square_to_cosine_hemisphere(sample2)
-        bs.pdf = mi.warp.square_to_cosine_hemisphere_pdf(bs.wo)
-        bs.eta = 1.0
-        bs.sampled_type = +mi.BSDFFlags.DiffuseReflection
-        return bs, mi.Color3f(self._f(si, bs.wo) * dr.pi)      # f cos / pdf
-
-    def to_string(self):
-        return "CameraWeighted"
+from plugin_util import CAMERA_WEIGHTED_C0 as C0
+from plugin_util import CAMERA_WEIGHTED_C1 as C1
+from plugin_util import camera_weighted_bsdf, make_si, to_vec
 
 
 @pytest.fixture(scope="module")
 def camera_weighted():
-    mi.register_bsdf("test_camera_weighted", lambda props: _CameraWeighted(props))
-    return {"type": "test_camera_weighted"}
+    return camera_weighted_bsdf()
 
 
 def _upper(rng, n):
