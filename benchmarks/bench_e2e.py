@@ -43,22 +43,26 @@ def write_capture(folder: Path, size: int, lights, pixels_per_texel: float) -> f
 
 
 class PeakMemory:
-    """The largest summed RSS of this process and its descendants, sampled every second."""
+    """The largest summed RSS of this process and its descendants, sampled every second,
+    each process's share at that moment (``parts``: this process first, then the others
+    largest first) and when it was (``when``, seconds from the start)."""
 
     def __init__(self):
-        self.peak, self._stop = 0, threading.Event()
+        self.peak, self.parts, self.when, self._stop = 0, [], 0.0, threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self):
-        me = psutil.Process()
+        me, start = psutil.Process(), time.perf_counter()
         while not self._stop.wait(1.0):
-            total = 0
+            rss = []
             for p in [me] + me.children(recursive=True):
                 try:
-                    total += p.memory_info().rss
+                    rss.append(p.memory_info().rss)
                 except psutil.Error:
                     pass
-            self.peak = max(self.peak, total)
+            if sum(rss) > self.peak:
+                self.peak, self.parts = sum(rss), rss[:1] + sorted(rss[1:], reverse=True)
+                self.when = time.perf_counter() - start
 
     def __enter__(self):
         self._thread.start()
@@ -95,6 +99,8 @@ def main():
     print(f"| {args.size}² | {args.lights[0] * args.lights[1]} | {args.jobs} | {wall / 60:.1f} | {n / wall:.0f} "
           f"| {n * args.lights[0] * args.lights[1] / wall:.3g} | {mem.peak / 2**30:.2f} "
           f"| {', '.join(r.material.provenance.get('stages', []))} |")
+    print(f"the peak at {mem.when / 60:.1f} min, GB per process (this one first): "
+          + ", ".join(f"{b / 2**30:.2f}" for b in mem.parts if b > 50 * 2**20))
 
 
 if __name__ == "__main__":
