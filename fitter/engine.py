@@ -63,11 +63,11 @@ def _task(task: str, chunk):
     path. By name, so that the worker runs its own import of it. Freed memory is kept
     (:mod:`fitter.heap`; idempotent), set per task rather than per worker so that it
     holds on any cluster's workers, however they were started, and whatever the sending
-    process does: Dask's nannies give their workers ``MALLOC_TRIM_THRESHOLD_`` (and leave
-    it in the sending process's environment for every later worker), which turns
-    glibc's adaptive mmap threshold off, and such a worker fitted at half the speed of a
-    plain process (60 against 125 texels/s, docs/benchmarks.md). BLAS is single-threaded
-    inside each chunk function, as in the client's process."""
+    process does: Dask's nannies give their workers ``MALLOC_TRIM_THRESHOLD_`` (a local
+    cluster's nannies leave it in this process's environment for every later worker too),
+    which turns glibc's adaptive mmap threshold off, and such a worker fitted at half the
+    speed of a plain process (60 against 125 texels/s, docs/benchmarks.md). BLAS is
+    single-threaded inside each chunk function, as in the client's process."""
     heap.keep_freed_memory()
     return resolve(task)(chunk)
 
