@@ -158,8 +158,8 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
              f"{summary['texels'][0]}×{summary['texels'][1]} texels; {summary['lights']['fit']} lights fitted, "
              f"{summary['lights']['held_out']} held out{cams}. PSNR in dB (peak = the ground truth's maximum); "
              f"best per column: {', '.join(f'{c}: {b}' for c, b in best.items())}.</p>")
-    if reciprocity_line(summary):
-        line = html.escape(reciprocity_line(summary))
+    line = html.escape(reciprocity_line(summary))
+    if line:
         intro += (f"<p>{line[0].upper() + line[1:]}. Every method is reciprocal, so "
                   f"views from where the ground truth is not are predicted from the swapped "
                   f"configuration.</p>")
