@@ -21,6 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fitter.eta_pool import ETA_POOLING  # noqa: E402
 from fitter.heap import keep_freed_memory  # noqa: E402
 from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_RIG_FILE, DEMO_TEXELS, FIT, RGL_DIR,  # noqa: E402
                                        RoundTripConfig, cameras_adding, parse_second_camera)
@@ -52,7 +53,10 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--spp", type=int, default=RoundTripConfig.spp)
     ap.add_argument("--reference-spp", type=int, default=RoundTripConfig.reference_spp)
-    ap.add_argument("--pool-eta", action="store_true", help="one η per material (fit --pool-eta)")
+    ap.add_argument("--eta-pooling", choices=ETA_POOLING, default=RoundTripConfig.eta_pooling,
+                    help="how a material's texels share η (fit --eta-pooling)")
+    ap.add_argument("--pool-eta", dest="eta_pooling", action="store_const", const="likelihood",
+                    help="--eta-pooling likelihood (fit --pool-eta)")
     ap.add_argument("--only", nargs="*", default=None, help="names to run (default, or RGL file stems)")
     ap.add_argument("--rig", default=str(DEMO_RIG_FILE),
                     help="rig file (default: the demo's, scenes/rig_two_cameras.json; the seed's one camera: "
@@ -85,7 +89,7 @@ def main(argv=None) -> int:
     for name, gt in cases:
         cfg = RoundTripConfig(rig_overrides=DEMO_RIG, texels=tuple(args.texels),
                               resolution=args.resolution, spp=args.spp,
-                              reference_spp=args.reference_spp, pool_eta=args.pool_eta, progress=False,
+                              reference_spp=args.reference_spp, eta_pooling=args.eta_pooling, progress=False,
                               cameras=cameras, rig=args.rig, lobe_fallback=not args.no_lobe_fallback)
         t0 = time.perf_counter()
         s = run_roundtrip(gt, Path(args.out) / name, cfg)

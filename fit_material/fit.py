@@ -6,10 +6,22 @@ from pathlib import Path
 
 import click
 
+from fitter.eta_pool import ETA_POOLING
 from fitter.pipeline import DEFAULT_ATOMS, DENSE_LIMIT, SchedulerUnreachable, WorkerDied, fit_capture
 from fitter.samples import summarize_exclusions
 
 from .options import grid_options, lobes_option
+
+
+def pooled_eta_lines(pooled) -> list[str]:
+    """One line per material whose texels share η (the provenance's ``pooled_eta``)."""
+    out = []
+    for label, c in (pooled or {}).items():
+        spread = (f", its texels' own estimates {c['estimates_25_75'][0]:.2f}–{c['estimates_25_75'][1]:.2f} "
+                  "(25th–75th percentile)" if "estimates_25_75" in c else "")
+        bound = ", at an end of the range (not determined by the data)" if c.get("at_bound") else ""
+        out.append(f"η of material {label}: {c['eta']:.3f} for {c['texels']} texels{spread}{bound}")
+    return out
 
 
 @click.command()
@@ -27,12 +39,15 @@ from .options import grid_options, lobes_option
 @lobes_option
 @click.option("--eta", type=click.FloatRange(min=1.0), default=None,
               help="fix η instead of fitting it")
-@click.option("--pool-eta/--per-texel-eta", default=False, show_default=True,
-              help="one η per material (the profile likelihood of its texels' misfits; for samples "
-                   "of one material at any orientation), or each texel's own (the weakest grazing "
-                   "rise its data allow)")
+@click.option("--eta-pooling", type=click.Choice(ETA_POOLING), default="median", show_default=True,
+              help="how the texels of one material share η: the median of their own estimates, held "
+                   "by the refit (with several cameras; one camera measures nothing to pool, and each "
+                   "texel keeps its own), the profile likelihood of their misfits (for in-model "
+                   "samples), or not at all (docs/fitting.md)")
+@click.option("--pool-eta", "eta_pooling", flag_value="likelihood", help="--eta-pooling likelihood")
+@click.option("--per-texel-eta", "eta_pooling", flag_value="none", help="--eta-pooling none")
 @click.option("--eta-clusters", type=click.IntRange(min=1), default=1, show_default=True, metavar="K",
-              help="materials in the sample for --pool-eta (texels clustered by albedo and k_s)")
+              help="materials in the sample for --eta-pooling (texels clustered by albedo and k_s)")
 @click.option("--lobe-fallback/--no-lobe-fallback", default=True, show_default=True,
               help="a texel whose own lobe predicts its held-out samples better than its table "
                    "takes the lobe (flag parametric; docs/fitting.md)")
@@ -53,11 +68,11 @@ from .options import grid_options, lobes_option
 @click.option("--scheduler", metavar="ADDRESS", default=None,
               help="fit the chunks on the Dask cluster of this scheduler (tcp://HOST:8786); the "
                    "work folder must be on storage all its workers see")
-def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, eta_clusters, lobe_fallback, grid,
+def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, eta_pooling, eta_clusters, lobe_fallback, grid,
         no_synthesis, strict, restart, keep_work, atoms, dense, jobs, scheduler):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
     if eta is not None:
-        pool_eta = False          # a fixed η needs no search
+        eta_pooling = "none"      # a fixed η is every texel's already
     if jobs == 0:
         raise click.BadParameter("expected a number of processes ≥ 1, or -1 for one per core",
                                  param_hint="--jobs")
@@ -69,7 +84,7 @@ def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, eta_clus
         atoms = 0                 # fit_capture: 0 is one table per texel, None the size's default
     try:
         r = fit_capture(capture, out, work=work, chunk=chunk, max_iter=max_iter, tol=tol, lobes=lobes,
-                        eta=eta, pool_eta=pool_eta, eta_clusters=eta_clusters, lobe_fallback=lobe_fallback,
+                        eta=eta, eta_pooling=eta_pooling, eta_clusters=eta_clusters, lobe_fallback=lobe_fallback,
                         grid=grid, synthesis=not no_synthesis, strict=strict, restart=restart,
                         keep_work=keep_work, jobs=jobs, scheduler=scheduler, dictionary=atoms)
     except (WorkerDied, SchedulerUnreachable) as e:
@@ -79,6 +94,8 @@ def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, pool_eta, eta_clus
     mat = r.material
     click.echo(f"wrote {out}: {mat.width}x{mat.height} texels, mean coverage {mat.coverage.mean():.1%}, "
                f"{mat.provenance['iterations']} iterations, {' + '.join(mat.provenance['stages'])}")
+    for line in pooled_eta_lines(mat.provenance["options"].get("pooled_eta")):
+        click.echo(line)
     for line in mat.provenance["undetermined"]:
         click.echo(f"note: not determined by the data: {line}", err=True)
     flagged = {k: v for k, v in mat.provenance["fit_flags"].items() if v}

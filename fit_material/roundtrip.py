@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from fitter.eta_pool import ETA_POOLING
 from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_RIG_FILE, DEMO_TEXELS, RoundTripConfig,
                                        cameras_adding, parse_second_camera)
 from material_roundtrip.report import format_table, noise_floor_line, reciprocity_line
@@ -48,9 +49,11 @@ def _common(f):
                           "(degrees; the sample must fit its image: up to 65° on the default rig); the fit "
                           "uses both, held-out lights are compared per camera"),
         lobes_option,
-        click.option("--pool-eta/--per-texel-eta", default=None,
-                     help="one η per material (fit --pool-eta) or each texel's own (fit --per-texel-eta)  "
-                          "[default: per texel; the demo pools]"),
+        click.option("--eta-pooling", type=click.Choice(ETA_POOLING), default=None,
+                     help="how a material's texels share η (fit --eta-pooling)  [default: median; the "
+                          "demo: likelihood]"),
+        click.option("--pool-eta", "eta_pooling", flag_value="likelihood", help="--eta-pooling likelihood"),
+        click.option("--per-texel-eta", "eta_pooling", flag_value="none", help="--eta-pooling none"),
         click.option("--dictionary", type=click.IntRange(min=1), default=None, metavar="K",
                      help="fit --dictionary K: evaluate the fit written as K canonical NDFs"),
         click.option("--heldout-every", type=click.IntRange(min=2), default=5, show_default=True,
@@ -72,12 +75,12 @@ def _common(f):
     return f
 
 
-def _config(geometry, rig, capture, noise, second_camera, lobes, pool_eta, dictionary, heldout_every,
+def _config(geometry, rig, capture, noise, second_camera, lobes, eta_pooling, dictionary, heldout_every,
             resolution, spp, reference_spp, no_render, quiet, export, **extra) -> RoundTripConfig:
     """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
     cameras = None if second_camera is None else cameras_adding(second_camera, geometry, rig)
     return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, cameras=cameras, lobes=lobes,
-                           pool_eta=bool(pool_eta), dictionary=dictionary,
+                           eta_pooling=eta_pooling or RoundTripConfig.eta_pooling, dictionary=dictionary,
                            heldout_every=heldout_every, resolution=resolution, spp=spp,
                            reference_spp=reference_spp,
                            render=not no_render, export=export, progress=not quiet, **extra)
@@ -126,10 +129,11 @@ def roundtrip(gt, out, texels, **opts):
 def demo(out, **opts):
     """The round trip on the embedded default ground truth (a procedural anisotropic
     satin, scenes/default_gt.json), sized for a few minutes on 2 cores. The satin is one
-    material at every orientation, so its fit pools η unless --per-texel-eta is given. Its
+    material at every orientation and in the model's family, so its fit pools η by the
+    likelihood of its texels' misfits unless --eta-pooling is given. Its
     rig is scenes/rig_two_cameras.json (cameras at 45° and 75°) unless --rig is given."""
-    if opts["pool_eta"] is None:
-        opts["pool_eta"] = True
+    if opts["eta_pooling"] is None:
+        opts["eta_pooling"] = "likelihood"
     given = opts["rig"] is not None
     if not given and opts["geometry"] == "rig":
         opts["rig"] = str(DEMO_RIG_FILE)

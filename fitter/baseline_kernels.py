@@ -277,7 +277,8 @@ def ggx_levenberg_marquardt(wi, wo, rho, w2, theta0, lo, hi, max_iter, tol):
     """Levenberg–Marquardt on the variable-projected residuals of each texel from
     ``theta0`` (N, 4), as :meth:`fitter.baselines.AnalyticBaseline._levenberg_marquardt`
     does it batched: forward-difference Jacobians, λ ÷ 3 on success and × 4 on failure,
-    done at a relative RSS decrease below ``tol`` or λ ≥ 10⁶; steps clipped to [lo, hi]."""
+    done at a relative RSS decrease below ``tol`` or λ ≥ 10⁶; steps clipped to the
+    texel's [lo, hi] ((N, 4) each; lo = hi holds a parameter)."""
     n, q = wi.shape[1], wi.shape[0]
     p, m, eps = theta0.shape[1], 3 * q, 1e-4
     out = theta0.copy()
@@ -286,21 +287,22 @@ def ggx_levenberg_marquardt(wi, wo, rho, w2, theta0, lo, hi, max_iter, tol):
     for t in range(n):
         col, rho_t = _texel_columns(wi, wo, rho, w2, t)
         theta = out[t].copy()
+        lo_t, hi_t = lo[t], hi[t]
         lam = 1e-2
-        rss = _ggx_residuals(theta, lo, hi, col, rho_t, g, scale, r)
+        rss = _ggx_residuals(theta, lo_t, hi_t, col, rho_t, g, scale, r)
         for _ in range(max_iter):
             for j in range(p):
                 th = theta.copy()
                 th[j] += eps
-                _ggx_residuals(th, lo, hi, col, rho_t, g, scale, r_new)
+                _ggx_residuals(th, lo_t, hi_t, col, rho_t, g, scale, r_new)
                 jac[j] = (r_new - r) / eps
             a, jtr = _normal_equations(jac, r)
             for i in range(p):
                 a[i, i] += lam * (a[i, i] + 1e-9)
             trial = theta - np.linalg.solve(a, jtr)
             for i in range(p):
-                trial[i] = min(max(trial[i], lo[i]), hi[i])
-            rss_new = _ggx_residuals(trial, lo, hi, col, rho_t, g, scale, r_new)
+                trial[i] = min(max(trial[i], lo_t[i]), hi_t[i])
+            rss_new = _ggx_residuals(trial, lo_t, hi_t, col, rho_t, g, scale, r_new)
             old = rss
             better = rss_new < old
             if better:

@@ -45,6 +45,8 @@ GGX_ETA_RANGE = (ops.ETA_FIT_RANGE[0], 4.0)
 #: mod π, not clipped), in the numpy and in the compiled fit.
 _GGX_LO = np.array([np.log(ALPHA_MIN), np.log(ALPHA_MIN), -np.inf, np.log(GGX_ETA_RANGE[0] - 1.0)])
 _GGX_HI = np.array([np.log(ALPHA_MAX), np.log(ALPHA_MAX), np.inf, np.log(GGX_ETA_RANGE[1] - 1.0)])
+#: ... and a held η (``AnisotropicGGX(eta=...)``) anywhere in ops.ETA_FIT_RANGE.
+_HELD_LO, _HELD_HI = (np.log(e - 1.0) for e in ops.ETA_FIT_RANGE)
 
 
 def _unit(v):
@@ -177,9 +179,10 @@ class AnalyticBaseline:
         return (np.take_along_axis(wi, idx[..., None], 0), wo, np.take_along_axis(rho, idx[..., None], 0),
                 np.take_along_axis(w2, idx, 0))
 
-    def _fit_chunk(self, wi, wo, rho, w2):
+    def _fit_chunk(self, wi, wo, rho, w2, texels=slice(None)):
         """Coarse grid search on ``grid_samples`` samples per texel, then LM on
-        ``lm_samples`` (the colours are solved on all samples afterwards)."""
+        ``lm_samples`` (the colours are solved on all samples afterwards); ``texels``:
+        the chunk's slice of the fit's texels."""
         n = wi.shape[1]
         gwi, gwo, grho, gw2 = self._take(wi, wo, rho, w2, self.grid_samples)
         cands = self._grid()
@@ -240,7 +243,7 @@ class AnalyticBaseline:
         thetas, albedo, ks, rss = [], [], [], []
         for a in range(0, n, self.chunk):   # bounded memory for any texel count
             s = slice(a, a + self.chunk)
-            theta = self._fit_chunk(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s])
+            theta = self._fit_chunk(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s], s)
             al, k, r = self._rss(wi[:, s], _texels(wo, s), rho[:, s], w2[:, s], theta)   # colours on all samples
             thetas.append(theta), albedo.append(al), ks.append(k), rss.append(r)
         theta = np.concatenate(thetas) if thetas else np.zeros((0, len(self.theta_names)))
@@ -361,17 +364,38 @@ class AnisotropicWard(AnalyticBaseline):
 
 class AnisotropicGGX(AnalyticBaseline):
     """Our microfacet model (docs/method.md §2) with an anisotropic GGX NDF turned by ψ and a
-    fitted Fresnel index η in GGX_ETA_RANGE."""
+    Fresnel index η: fitted in GGX_ETA_RANGE, or held at ``eta`` (a float or one per
+    texel, in ops.ETA_FIT_RANGE) where the caller knows it."""
 
     name = "ggx_aniso"
     theta_names = ("log_alpha_u", "log_alpha_v", "angle", "log_eta_minus_1")
+
+    def __init__(self, max_iter: int = 30, chunk: int = 1024, grid_samples: int = 64,
+                 lm_samples: int = 256, tol: float = 1e-6, eta=None):
+        super().__init__(max_iter, chunk, grid_samples, lm_samples, tol)
+        self.eta = eta
+
+    def fit(self, samples) -> "AnisotropicGGX":
+        n = np.asarray(samples.wi).shape[1]
+        self._held = None if self.eta is None else np.clip(np.log(np.broadcast_to(
+            np.asarray(self.eta, np.float64), (n,)) - 1.0), _HELD_LO, _HELD_HI)
+        return super().fit(samples)
 
     def _grid(self):
         g = _anisotropic_grid()
         return np.concatenate([g, np.full((len(g), 1), np.log(0.5))], axis=1)
 
     def _clip(self, theta):
-        return np.clip(theta, _GGX_LO, _GGX_HI)
+        return np.clip(theta, _GGX_LO, _GGX_HI) if self.eta is None else np.clip(
+            theta, np.r_[_GGX_LO[:3], _HELD_LO], np.r_[_GGX_HI[:3], _HELD_HI])
+
+    def _bounds(self, texels, n):
+        """θ's bounds (n, 4) for the ``texels`` (a slice) of a chunk, η held (lo = hi)
+        where it is given."""
+        lo, hi = np.repeat(_GGX_LO[None], n, 0), np.repeat(_GGX_HI[None], n, 0)
+        if self._held is not None:
+            lo[:, 3] = hi[:, 3] = self._held[texels]
+        return lo, hi
 
     def _decode(self, theta):
         theta = _wrap_angle(self._clip(theta), 2)
@@ -381,16 +405,17 @@ class AnisotropicGGX(AnalyticBaseline):
     def _lobe(self, wi, wo, p):
         return ggx_lobe(wi, wo, p["alpha_u"], p["alpha_v"], p["angle"], p["eta"])
 
-    def _fit_chunk(self, wi, wo, rho, w2):
+    def _fit_chunk(self, wi, wo, rho, w2, texels=slice(None)):
         """:meth:`AnalyticBaseline._fit_chunk` compiled, one texel at a time
         (:func:`fitter.baseline_kernels.ggx_grid_search`, :func:`~fitter.baseline_kernels.ggx_levenberg_marquardt`)."""
         cands = self._grid()
         p = self._decode(cands)
         gwi, gwo, grho, gw2 = _per_sample(*self._take(wi, wo, rho, w2, self.grid_samples))
         theta = cands[kernels.ggx_grid_search(gwi, gwo, grho, gw2, p["alpha_u"], p["alpha_v"], p["angle"], p["eta"])]
+        lo, hi = self._bounds(texels, wi.shape[1])
+        theta = np.clip(theta, lo, hi)      # a held η from the start
         return kernels.ggx_levenberg_marquardt(*_per_sample(*self._take(wi, wo, rho, w2, self.lm_samples)),
-                                               np.ascontiguousarray(theta), _GGX_LO, _GGX_HI, self.max_iter,
-                                               self.tol)
+                                               theta, lo, hi, self.max_iter, self.tol)
 
     def to_material(self, height: int, width: int, grid: NDFGrid = DEFAULT_GRID,
                     log_step: float = 0.02) -> Material:

@@ -34,7 +34,8 @@ class ChunkInputs:
     ok: np.ndarray          # (N,) texels with enough samples
     base: np.ndarray | None  # (N, size) completed tables (refit), normalised
     folds: np.ndarray       # (Q,) the cross-validation fold of each sample (fitter.validation)
-    joint: AnisotropicGGX | None  # the joint fit (fitter.joint_lobe): free η, several cameras
+    joint: AnisotropicGGX | None  # the joint fit (fitter.joint_lobe), several cameras
+    joint_candidates: np.ndarray  # (N,) bool: texels for which the joint fit is a candidate
 
 
 @dataclass(frozen=True)

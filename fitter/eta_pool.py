@@ -1,18 +1,26 @@
-"""One η for the texels of one material: the profile likelihood of their misfits
-(docs/method.md §5.7, and §4 on why a single view cannot fix η per texel).
+"""One η for the texels of one material (docs/method.md §5.7, and §4 on why a single view
+cannot fix η per texel; docs/fitting.md, "One η per material").
 
-With one camera every light gives a texel one half vector, so a texel's own samples fix
-only the product F̂(i·h; η) D(h): its η is decided by the shape prior, and it scatters to
-the ends of the search range wherever the prior's shape is off. The texels of one
-material share η, and their misfits together have a minimum that the data decide. So
-``fit --pool-eta`` first records every texel's misfit of the prior on a common grid of η
-(:func:`fitter.eta_search.eta_candidates`, log-spaced in η − 1), then each cluster of texels
-(one material; :func:`material_clusters`) takes the η of the largest likelihood: with a
-noise level of its own for every texel (the prior fits some texels far worse than others,
-a satin's half-hidden second lobe, say), the profile likelihood of η is, up to constants,
-−Σ_texels log misfit(η) (each texel's misfit is a mean square), so every texel counts by
-the shape of its curve and not by its size. The minimum of Σ log misfit is refined by a
-parabola through it.
+η is a property of the material (its coating's index), not of the texel, and a texel's
+own estimate is noisy: with two cameras its joint GGX fit measures η where the GGX form
+explains its grazing rise and runs to a bound where it does not, and the conservative
+rule of :mod:`fitter.eta_search` then guesses from the shape prior, scattering to the
+ends of the range. Two ways to share it over the texels of each material (a cluster,
+:func:`material_clusters`):
+
+- the **median** of the texels' own estimates, in log(η − 1) (:func:`pool_estimates`,
+  ``fit``'s default with several cameras): what the pipeline's refit holds. A stray
+  texel or the 30 % at a bound do not move it, where a mean (or a least-squares fit
+  weighting every texel by its size) would.
+- the **profile likelihood** of the texels' misfits (:func:`pool_over_materials`,
+  ``fit --pool-eta``): every texel's misfit of the prior on a common grid of η
+  (:func:`fitter.eta_search.eta_candidates`, log-spaced in η − 1); with a noise level of
+  its own for every texel (the prior fits some texels far worse than others, a satin's
+  half-hidden second lobe, say), the profile likelihood of η is, up to constants,
+  −Σ_texels log misfit(η) (each texel's misfit is a mean square), so every texel counts
+  by the shape of its curve and not by its size. The minimum of Σ log misfit is refined
+  by a parabola through it. It is the prior's criterion, so it suits in-model samples
+  (the demo's satin), not measured ones (docs/roundtrip.md).
 """
 from __future__ import annotations
 
@@ -21,6 +29,11 @@ import numpy as np
 from microfacet.ops import LUMINANCE
 
 from .eta_search import eta_candidates
+
+#: How the texels of one material share η (``fit --eta-pooling``; docs/fitting.md):
+#: the median of their own estimates (:func:`pool_estimates`), the profile likelihood of
+#: their misfits (:func:`pool_over_materials`), or not at all.
+ETA_POOLING = ("median", "likelihood", "none")
 
 
 def material_clusters(features, n_clusters: int = 1, seed: int = 0) -> np.ndarray:
@@ -116,3 +129,36 @@ def pool_over_materials(res: dict, n_clusters: int = 1, seed: int = 0) -> tuple[
     misfit = np.asarray(res["eta_misfit"], np.float64)
     labels = material_clusters(material_features(res["albedo"], res["ks"]), n_clusters, seed)
     return pooled_eta(eta_candidates(misfit.shape[1]), misfit, labels, ok)
+
+
+def median_eta(eta, labels, usable=None) -> tuple[np.ndarray, dict]:
+    """η per texel: for each cluster of ``labels``, the median of its ``usable`` texels'
+    own estimates ``eta`` (N,), taken in log(η − 1) (the scale of the η search), so an end
+    of the range or a stray texel does not move it. Returns the η map and, per cluster,
+    its η, texel count and the spread of the estimates (their 25th and 75th percentiles)."""
+    eta = np.asarray(eta, np.float64)
+    labels = np.asarray(labels)
+    t = np.log(np.maximum(eta, 1.0 + 1e-9) - 1.0)
+    use = np.isfinite(t) if usable is None else np.asarray(usable, bool) & np.isfinite(t)
+    out = np.empty(len(labels))
+    per_cluster = {}
+    for c in np.unique(labels):
+        members = labels == c
+        pick = members & use
+        tc = np.percentile(t[pick], [25, 50, 75]) if pick.any() else np.full(3, np.median(t))
+        out[members] = 1.0 + np.exp(tc[1])
+        per_cluster[int(c)] = {"eta": float(1.0 + np.exp(tc[1])), "texels": int(members.sum()),
+                               "estimates_25_75": [float(1.0 + np.exp(x)) for x in tc[[0, 2]]]}
+    return out, per_cluster
+
+
+def pool_estimates(res: dict, n_clusters: int = 1, seed: int = 0) -> tuple[np.ndarray, dict]:
+    """η per texel from a fit ``res`` (a stage result with ``eta``, ``albedo``, ``ks``,
+    ``ok``): the texels clustered into ``n_clusters`` materials as in
+    :func:`pool_over_materials`, each cluster's η the median of its texels' own
+    (:func:`median_eta`)."""
+    ok = np.asarray(res["ok"], bool)
+    if not ok.any():
+        raise ValueError("no texel could be fitted, so there is no η to pool")
+    labels = material_clusters(material_features(res["albedo"], res["ks"]), n_clusters, seed)
+    return median_eta(res["eta"], labels, ok)

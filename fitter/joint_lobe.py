@@ -26,9 +26,10 @@ from .baselines import GGX_ETA_RANGE, AnisotropicGGX
 from .samples import TexelSamples
 
 
-def fit_joint_lobe(samples: TexelSamples, valid) -> AnisotropicGGX:
-    """The joint GGX fit of each texel of ``samples`` to its ``valid`` (Q, N) samples."""
-    return AnisotropicGGX().fit(replace(samples, valid=valid))
+def fit_joint_lobe(samples: TexelSamples, valid, eta=None) -> AnisotropicGGX:
+    """The joint GGX fit of each texel of ``samples`` to its ``valid`` (Q, N) samples; η
+    fitted, or held at ``eta`` (a float or (N,)) where the fit is given it."""
+    return AnisotropicGGX(eta=eta).fit(replace(samples, valid=valid))
 
 
 def joint_fold_errors(samples: TexelSamples, valid, folds, model: AnisotropicGGX) -> np.ndarray:

@@ -75,6 +75,10 @@ class PartialNDFFit:
         σ's starting tables (nt, nphi) or (N, nt, nphi); None: σ = 1 first (§5.4).
     eta : None, float or (N,) array
         Fixes η (one value, or one per texel) instead of fitting it.
+    joint_texels : None or (N,) bool array
+        With a fixed ``eta`` and several cameras: the texels whose joint GGX fit, at that
+        η, is a candidate of step 8 (the pipeline's refit gives those whose own joint fit
+        determined η); None: no joint fit at a fixed η.
     min_samples : int
         Valid samples a texel needs to be fitted.
     lobes : int or "auto"
@@ -121,11 +125,16 @@ class PartialNDFFit:
     parametric_, joint_ : (N,) bool
         The texels that took a parametric lobe (step 8); of those, the texels that took
         their joint GGX fit (:mod:`fitter.joint_lobe`).
+    eta_determined_ : (N,) bool
+        The texels for which the joint fit was a candidate: with a free η, those whose
+        joint fit determined η (:func:`fitter.joint_lobe.eta_determined`); with a fixed
+        one, ``joint_texels``.
     """
 
     def __init__(self, grid: NDFGrid = DEFAULT_GRID, max_iter: int = 30, tol: float = 1e-4,
                  diffuse_percentile: float = 5.0, n_eta: int = 16, chunk: int = 2048,
-                 raster: int = 32, close: int = 1, init=None, eta=None, min_samples: int = 16,
+                 raster: int = 32, close: int = 1, init=None, eta=None, joint_texels=None,
+                 min_samples: int = 16,
                  lobes: int | str = 1, sweeps: int = 10, warm_sweeps: int = 6,
                  dim_fraction: float = 0.25, eta_rounds: int = 2, diffuse: str = "prior",
                  eta_tolerance: float = ETA_TOLERANCE, eta_misfit: bool = False,
@@ -133,6 +142,7 @@ class PartialNDFFit:
         self.grid, self.max_iter, self.tol = grid, max_iter, tol
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
         self.raster, self.close, self.init, self.eta = raster, close, init, eta
+        self.joint_texels = joint_texels
         self.min_samples, self.lobes = min_samples, lobes
         self.sweeps, self.warm_sweeps = sweeps, warm_sweeps
         self.dim_fraction, self.eta_rounds, self.diffuse = dim_fraction, eta_rounds, diffuse
@@ -177,9 +187,12 @@ class PartialNDFFit:
         self.lobe_ = np.zeros((n, 2 if self.lobes == "auto" else self.lobes, 6))
         self.lobe_count_ = np.zeros(n, np.int64)
         self.residual_, self.parametric_, self.joint_ = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
+        self.eta_determined_ = np.zeros(n, bool)
         self.eta_misfit_ = np.zeros((n, self.n_eta if self.eta_misfit else 0))
         histories, self.phase_histories_ = [], []
         fixed = None if self.eta is None else np.broadcast_to(np.asarray(self.eta, np.float64), (n,))
+        joint_texels = None if fixed is None or self.joint_texels is None else np.broadcast_to(
+            np.asarray(self.joint_texels, bool), (n,))
         starts = range(0, n, self.chunk)
         if self.progress:
             from tqdm import tqdm
@@ -188,7 +201,8 @@ class PartialNDFFit:
             sel = slice(a, min(a + self.chunk, n))
             base = None if base_tables is None else np.asarray(base_tables)[sel]
             histories.append(self._fit_chunk(samples.subset(sel), sel, base,
-                                             None if fixed is None else fixed[sel]))
+                                             None if fixed is None else fixed[sel],
+                                             None if joint_texels is None else joint_texels[sel]))
         m = max(len(h) for h in histories)
         w = np.array([min(self.chunk, n - a) for a in range(0, n, self.chunk)], float)
         padded = np.array([np.pad(h, (0, m - len(h))) for h in histories])
@@ -197,12 +211,12 @@ class PartialNDFFit:
         return self
 
     # -- one chunk ------------------------------------------------------------------------
-    def _fit_chunk(self, s: TexelSamples, sel, base_tables, fixed_eta):
+    def _fit_chunk(self, s: TexelSamples, sel, base_tables, fixed_eta, joint_texels=None):
         """Rounds of [η search (except in round 0), then the σ/D fixed-point iteration at
         that η until the tables change by less than ``tol``]. η is held during each
         iteration: searching it while σ, a_d and the lobes are still moving lets the
         search wander into wrong (η, lobe) basins."""
-        c = self._prepare(s, base_tables)
+        c = self._prepare(s, base_tables, fixed_eta, joint_texels)
         rounds = [self._round(c, self._first_start(s, c, fixed_eta))]
         for k in range(0 if fixed_eta is not None else self.eta_rounds):
             rounds.append(self._round(c, self._next_start(s, c, rounds[-1], first=(k == 0))))
@@ -210,7 +224,7 @@ class PartialNDFFit:
         self.phase_histories_.append([r.changes for r in rounds])
         return np.concatenate([r.changes for r in rounds])
 
-    def _prepare(self, s: TexelSamples, base_tables) -> ChunkInputs:
+    def _prepare(self, s: TexelSamples, base_tables, fixed_eta=None, joint_texels=None) -> ChunkInputs:
         """The chunk's inputs; a sample counts where it and its half vector lie above the
         surface."""
         g = self.grid
@@ -222,6 +236,7 @@ class PartialNDFFit:
         feats, cos4 = slope_features(h)
         idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
         splat = Splat((idx, w), g.size)
+        joint, candidates = _joint_fit(s, valid, fixed_eta, joint_texels)
         return ChunkInputs(
             rho=s.rho.astype(np.float64), valid=valid, cos_d=cos_d, cos_i=np.maximum(wi[..., 2], 0.0),
             feats_t=np.ascontiguousarray(feats.transpose(1, 0, 2)), feats_q=feats, cos4=cos4,
@@ -232,7 +247,7 @@ class PartialNDFFit:
             ok=valid.sum(0) >= self.min_samples,
             base=None if base_tables is None else self._normalised(base_tables, s.n_texels),
             folds=sample_folds(valid.shape[0], s.camera),
-            joint=fit_joint_lobe(s, valid) if self.eta is None and several_cameras(s.camera) else None)
+            joint=joint, joint_candidates=candidates)
 
     def _first_start(self, s: TexelSamples, c: ChunkInputs, fixed_eta) -> Start:
         """Round 0: η = ETA_START (or the fixed one), σ from ``init`` or the completed
@@ -270,7 +285,7 @@ class PartialNDFFit:
         over η from ``r``'s P = ``p``), searched only where the joint fit did not determine
         η; the others take the joint fit's (:func:`_measured_eta`). Each texel's search is
         its own, so leaving texels out changes nothing for the rest."""
-        todo = np.flatnonzero(~_eta_measured(c))
+        todo = np.flatnonzero(~c.joint_candidates)
         eta = _measured_eta(c, r.start.eta)
         if todo.size == 0:
             return eta
@@ -320,6 +335,7 @@ class PartialNDFFit:
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None]) if (model == JOINT).any() else fres
         self.tables_[sel] = tables.reshape(n, *self.grid.shape)
         self.parametric_[sel], self.joint_[sel] = model != TABLE, model == JOINT
+        self.eta_determined_[sel] = c.joint_candidates
         self.observed_[sel] = (c.region & ok[:, None]).reshape(n, *self.grid.shape)
         self.sampled_[sel] = (c.sampled & ok[:, None]).reshape(n, *self.grid.shape)
         self.ks_[sel] = np.where(ok[:, None], ks, 0.0)
@@ -388,15 +404,20 @@ class PartialNDFFit:
         return tables, ks_y, prior_s
 
 
-def _eta_measured(c: ChunkInputs) -> np.ndarray:
-    """(N,) bool: the texels whose η the joint fit determines (several cameras, a free η:
-    :func:`fitter.joint_lobe.eta_determined`)."""
-    return np.zeros(c.ok.size, bool) if c.joint is None else eta_determined(c.joint)
+def _joint_fit(s: TexelSamples, valid, fixed_eta, joint_texels):
+    """The chunk's joint GGX fit (:mod:`fitter.joint_lobe`; several cameras) and the texels
+    (N,) for which it is a candidate: at a free η, where it determines η; at a fixed
+    one, ``joint_texels`` (None: no joint fit)."""
+    n = valid.shape[1]
+    if not several_cameras(s.camera) or (fixed_eta is not None and (joint_texels is None or not joint_texels.any())):
+        return None, np.zeros(n, bool)
+    joint = fit_joint_lobe(s, valid, fixed_eta)
+    return joint, eta_determined(joint) if fixed_eta is None else np.asarray(joint_texels, bool)
 
 
 def _measured_eta(c: ChunkInputs, eta):
     """A copy of ``eta`` (N,) with the joint fit's η where it determines η."""
-    return np.where(_eta_measured(c), c.joint.params_["eta"], eta) if c.joint is not None else np.array(eta)
+    return np.where(c.joint_candidates, c.joint.params_["eta"], eta) if c.joint is not None else np.array(eta)
 
 
 def _specular(c: ChunkInputs, diffuse, sig_i, sig_o):

@@ -8,10 +8,12 @@ synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.partial
 redoes σ, the observed bins, k_s and η with the completed tables (docs/method.md §5.5).
 :func:`fit_capture` runs it; ``fit-material fit`` is its command line.
 
-With ``--pool-eta`` (for a sample of one material, whatever its orientation pattern), a
-first pass records each texel's misfit over η and the whole fit then holds one η per
-material (:func:`fitter.eta_pool.pool_over_materials`): with one view, a texel's NDF and
-Fresnel rise are confounded bin by bin, so its own η is fixed only by the shape prior.
+η is one per material (``--eta-pooling``, docs/fitting.md "One η per material"): by
+default, with several cameras, the refit holds each material's median of the partial
+fit's per-texel η (:func:`fitter.eta_pool.pool_estimates`); with ``likelihood`` (``--pool-eta``)
+a first pass records each texel's misfit over η and the whole fit holds the η of their
+profile likelihood (:func:`fitter.eta_pool.pool_over_materials`); ``none`` keeps each
+texel's own.
 
 Resumable: each chunk's result is a checkpoint file in the work folder (``--work``, by
 default ``.<MATERIAL>.work`` beside the output); a rerun with the same capture and
@@ -49,7 +51,7 @@ from microfacet.material import FIT_FLAGS, Material, observed_fraction
 from microfacet.streaming import read_rows, release
 
 from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 (fit_material's errors)
-from .eta_pool import pool_over_materials
+from .eta_pool import ETA_POOLING, pool_estimates, pool_over_materials
 from .partial import PartialNDFFit, refit
 from .quality import bounded_parameters, flag_counts
 from .sample_cache import cached_samples, write_sample_cache
@@ -78,7 +80,7 @@ ONE_VIEW = ("one camera: every light gives a texel one half vector, so its sampl
             "shadowing come from the shape prior, not from the data")
 
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "residual", "eta_misfit", "parametric",
-           "joint", "history")
+           "joint", "eta_determined", "history")
 
 
 def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
@@ -165,9 +167,8 @@ def _run_chunks(stage, manifest, work, n, chunk, grid, options, engine=None, pro
     arrays of all chunks. A checkpoint is named by its texel range, so one written with
     another ``chunk`` is never mistaken for this one's."""
     from tqdm import tqdm
-    def own(a, b):          # a per-texel η map is cut to the chunk's texels
-        eta = options.get("eta")
-        return {**options, "eta": eta[a:b]} if isinstance(eta, np.ndarray) else options
+    def own(a, b):          # per-texel options (an η map, the joint texels) cut to the chunk's
+        return {k: v[a:b] if isinstance(v, np.ndarray) else v for k, v in options.items()}
 
     # absolute: a Dask worker, perhaps on another machine, has its own working directory
     work = Path(work).absolute()
@@ -215,7 +216,7 @@ class FitResult:
     """What :func:`fit_capture` returns: the saved ``material``, the ``partial`` one of
     the partial fit (before synthesis, not saved), the merged image ``exclusions`` and
     ``stats`` (``iterations`` of the partial fit; ``synthesis``: its statistics;
-    ``pooled_eta`` with ``pool_eta``)."""
+    ``pooled_eta``: each material's η where it was pooled)."""
 
     material: Material
     partial: Material
@@ -286,7 +287,7 @@ def output_atoms(texels: int, dictionary: int | None = None) -> int:
 
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
-                pool_eta: bool = False, eta_clusters: int = 1, lobe_fallback: bool = True,
+                eta_pooling: str = "median", eta_clusters: int = 1, lobe_fallback: bool = True,
                 synthesis: bool = True, strict: bool = False,
                 restart: bool = False, keep_work: bool = False, jobs: int = 1,
                 scheduler: str | None = None, dictionary: int | None = None, progress: bool = True) -> FitResult:
@@ -315,15 +316,17 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         Fix η instead of fitting it.
     grid : NDFGrid
         The NDF table layout.
-    pool_eta : bool
-        One η per material: a first pass records each texel's misfit over η, and the
-        texels of each material share the η of the largest profile likelihood
-        (:func:`fitter.eta_pool.pool_over_materials`). Otherwise (the default) each
-        texel's own η by the conservative rule of :mod:`fitter.eta_search`: with one camera
-        η is not determined by the data (docs/method.md §4), and that rule takes the
-        weakest grazing rise they allow.
+    eta_pooling : {"median", "likelihood", "none"}
+        How the texels of one material share η (with ``eta`` None). "median": the partial
+        fit's per-texel η (the joint fit's where it determines η, else the conservative
+        rule of :mod:`fitter.eta_search`), then each material's median held by the refit
+        (:func:`fitter.eta_pool.pool_estimates`), with several cameras; with one camera
+        nothing is measured to pool (docs/method.md §4) and each texel keeps its own.
+        "likelihood": a first pass records each texel's misfit over η, and the whole fit
+        holds the η of their profile likelihood (:func:`fitter.eta_pool.pool_over_materials`).
+        "none": each texel's own η.
     eta_clusters : int
-        Materials in the sample, for ``pool_eta`` (texels clustered by albedo and k_s).
+        Materials in the sample, for ``eta_pooling`` (texels clustered by albedo and k_s).
     lobe_fallback : bool
         Texels whose own lobe predicts their held-out samples better than their table
         take the lobe (:mod:`fitter.validation`; flag ``parametric``).
@@ -355,8 +358,10 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
     FitResult
         The saved material, the partial one, the image exclusions and the statistics.
     """
-    if pool_eta and eta is not None:
-        raise ValueError("give either a fixed eta or pool_eta, not both")
+    if eta_pooling not in ETA_POOLING:
+        raise ValueError(f"eta_pooling must be one of {', '.join(ETA_POOLING)}, got {eta_pooling!r}")
+    if eta is not None:
+        eta_pooling = "none"          # a fixed η is one for every texel already
     if jobs == -1:
         jobs = cpu_count()
     if jobs < 1:
@@ -365,7 +370,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         raise ValueError("give either jobs > 1 (a local cluster) or a scheduler, not both")
     capture, out = Path(capture), Path(out)
     manifest = Manifest.load(capture)
-    options = {"max_iter": max_iter, "tol": tol, "lobes": lobes, "eta": eta, "pool_eta": pool_eta,
+    options = {"max_iter": max_iter, "tol": tol, "lobes": lobes, "eta": eta, "eta_pooling": eta_pooling,
                "eta_clusters": eta_clusters, "lobe_fallback": lobe_fallback, "grid": grid.to_json(),
                "strict": strict}
     work = Path(work) if work else out.parent / f".{out.name}.work"
@@ -390,7 +395,7 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
     stats = {}
     # every image read once; its exclusion report is the capture's
     exclusions = write_sample_cache(capture, manifest, work / SAMPLES, strict, progress=progress)
-    if options["pool_eta"]:
+    if options["eta_pooling"] == "likelihood":
         search = run("eta-search", eta_misfit=True, lobe_fallback=False)   # only its misfits count
         kw["eta"], clusters = pool_over_materials(search, options["eta_clusters"])
         stats["pooled_eta"] = options["pooled_eta"] = clusters
@@ -399,6 +404,11 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
     partial = _material(grid, first, _texel_maps(first, w, h), w, h,
                         provenance={"stage": "partial", "capture": str(capture)})
     res, synthesized, confidence, stages = first, None, None, ["partial fit"]
+    pooled = options["eta_pooling"] == "median" and manifest.n_cameras > 1
+    if pooled:              # the refit (or, without synthesis, a second pass) holds it
+        kw["eta"], clusters = pool_estimates(first, options["eta_clusters"])
+        kw["joint_texels"] = np.asarray(first["eta_determined"], bool)
+        stats["pooled_eta"] = options["pooled_eta"] = clusters
     if synthesis:
         from .synthesis import synthesize
 
@@ -409,6 +419,9 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         stats["synthesis"] = result.stats
         res = run("refit", _tables_file(result.tables, work / "synthesis" / "tables.npy", n, grid))
         stages += ["synthesis", "refit"]
+    elif pooled:
+        res = run("pooled")
+        stages += ["fit at the pooled η"]
     maps = _texel_maps(res, w, h, confidence)
     provenance = {
         "source": "fit-material fit", "capture": str(capture), "stages": stages,

@@ -28,7 +28,7 @@ import numpy as np
 
 from microfacet import ops
 
-from .joint_lobe import eta_determined, joint_fold_errors, joint_tables
+from .joint_lobe import joint_fold_errors, joint_tables
 from .prior import signal_weight
 from .splat import splat_and_fill
 
@@ -145,9 +145,10 @@ def with_joint(joint, model, completed, weights, tables, ks, eta, diffuse):
 def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
     """Step 8 of :class:`fitter.partial.PartialNDFFit`: each texel's candidate
     (:func:`choose_model`) and the chunk's tables (N, size), k_s (N, 3), η (N,) and a_d/π
-    (N, 3) with it. The joint fit ``c.joint``, which chooses its own η, is a candidate
-    where the chunk has one (a free η, several cameras: one view cannot fix η) and only
-    where its η is determined (:func:`fitter.joint_lobe.eta_determined`).
+    (N, 3) with it. The joint fit ``c.joint`` is a candidate where the chunk has one
+    (several cameras: one view cannot fix η) for the texels ``c.joint_candidates``: where
+    its own η is determined (:func:`fitter.joint_lobe.eta_determined`), or, at a held η,
+    where the partial fit's was (:class:`fitter.partial.PartialNDFFit`'s ``joint_texels``).
 
     Parameters
     ----------
@@ -166,7 +167,7 @@ def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
     """
     errors, fit = table_errors(grid, c, r, fresnel), c.joint
     if fit is not None:
-        joint_errors = np.where(eta_determined(fit), joint_fold_errors(s, c.valid, c.folds, fit), np.inf)
+        joint_errors = np.where(c.joint_candidates, joint_fold_errors(s, c.valid, c.folds, fit), np.inf)
         errors = np.concatenate([errors, joint_errors[None]])
     model = np.where(c.ok, choose_model(errors), TABLE).astype(np.int8)
     tables, ks, eta, diffuse = r.tables, r.ks, r.start.eta, r.diffuse

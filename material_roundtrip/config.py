@@ -39,7 +39,7 @@ class RoundTripConfig:
     capture: str = "mitsuba"               # the rig's simulated camera, or "closed-form" (numpy)
     noise: float = 0.0                     # relative sensor noise of the capture
     lobes: int | str = "auto"              # GGX lobes of the fitter's shape prior (fit --lobes)
-    pool_eta: bool = False                 # one η per material (fit --pool-eta)
+    eta_pooling: str = "median"            # how a material's texels share η (fit --eta-pooling)
     lobe_fallback: bool = True             # texels whose lobe predicts better take it (fitter.validation)
     dictionary: int | None = None          # fit --dictionary K: K canonical NDFs, index and rotation
     baselines: tuple[str, ...] = tuple(BASELINES)

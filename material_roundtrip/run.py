@@ -105,7 +105,7 @@ def fit_stage(capture: Path, out: Path, config: RoundTripConfig) -> tuple[Materi
     (``out/partial``) and the fit's statistics. Chunks of 2048 texels."""
     from fitter.pipeline import fit_capture
 
-    r = fit_capture(capture, out / "fit", chunk=2048, lobes=config.lobes, pool_eta=config.pool_eta,
+    r = fit_capture(capture, out / "fit", chunk=2048, lobes=config.lobes, eta_pooling=config.eta_pooling,
                     lobe_fallback=config.lobe_fallback, dictionary=config.dictionary,
                     progress=config.progress)
     r.partial.save(out / "partial")

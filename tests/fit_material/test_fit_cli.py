@@ -12,7 +12,7 @@ import pytest
 import fitter.pipeline as pipeline
 import fitter.sample_cache as sample_cache
 from fit_material.main import main
-from microfacet.capture import Manifest
+from microfacet.capture import CaptureImage, Manifest
 from microfacet.material import FIT_FLAGS, Material
 from microfacet.procedural import tabulate_material
 from microfacet.reference import test_manifest, write_reference_capture
@@ -72,6 +72,44 @@ def test_pool_eta_gives_the_material_one_eta(capture, tmp_path, capsys):
     code, _, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis"], capsys)
     per = Material.load(out)
     assert code == 0 and "pooled_eta" not in per.provenance["options"] and np.abs(per.eta - 1.5).max() < 0.1
+
+
+@pytest.fixture(scope="module")
+def two_camera_capture(tmp_path_factory):
+    """A GGX material (η = 1.6) in a checker of orientations, from the 45° camera and a
+    steep one (15° from the normal, opposite azimuth)."""
+    folder = tmp_path_factory.mktemp("two_cameras")
+    base = test_manifest(texels=(3, 3), lights=(12, 12))
+    steep = test_manifest(texels=(3, 3), lights=(12, 12), camera_theta_deg=15.0, camera_phi_deg=180.0).camera
+    images = [CaptureImage(im.file.replace(".exr", f"_c{c}.exr"), im.led, im.gantry_mm, im.light_position,
+                           im.intensity, im.exposure_s, c) for im in base.images for c in (0, 1)]
+    m = Manifest(cameras=[base.camera, steep], sample=base.sample, images=images, rig=base.rig)
+    mat = tabulate_material("ggx", 0.2, 0.35, rotation_deg=30, eta=1.6, ks=0.3, albedo=(0.4, 0.3, 0.2),
+                            texels=(3, 3), pattern="checker", squares=2)
+    for k in (0, 1):
+        write_reference_capture(folder, m.for_camera(k), mat)
+    m.save(folder)
+    return folder
+
+
+def test_with_two_cameras_a_material_shares_the_median_of_its_texels_eta(two_camera_capture, tmp_path, capsys):
+    """By default (--eta-pooling median) the refit holds one η for the material: the
+    median, in log(η − 1), of the partial fit's per-texel η; without synthesis a second
+    pass holds it. The CLI prints it; --per-texel-eta keeps each texel's own."""
+    r = pipeline.fit_capture(two_camera_capture, tmp_path / "lib", progress=False)
+    pooled = r.stats["pooled_eta"][0]
+    own = r.partial.eta.ravel()
+    assert np.isclose(pooled["eta"], 1.0 + np.exp(np.median(np.log(own - 1.0))))
+    assert np.allclose(r.material.eta, np.float32(pooled["eta"])) and abs(pooled["eta"] - 1.6) < 0.1
+    assert r.material.provenance["stages"] == ["partial fit", "synthesis", "refit"]
+    assert np.all((r.material.ks >= 0) & (r.material.ks <= 1)) and np.abs(r.material.ks / 0.3 - 1).max() < 0.1
+    out = tmp_path / "cli"
+    code, stdout, _ = _run(["fit", str(two_camera_capture), "-o", str(out), "--no-synthesis"], capsys)
+    mat = Material.load(out)
+    assert code == 0 and "η of material 0:" in stdout and "fit at the pooled η" in mat.provenance["stages"]
+    assert np.ptp(mat.eta) == 0 and "pooled_eta" in mat.provenance["options"]
+    code, _, _ = _run(["fit", str(two_camera_capture), "-o", str(out), "--no-synthesis", "--per-texel-eta"], capsys)
+    assert code == 0 and "pooled_eta" not in Material.load(out).provenance["options"]
 
 
 def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):

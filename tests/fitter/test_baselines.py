@@ -54,6 +54,24 @@ def test_ggx_baseline_recovers_anisotropic_ggx():
     assert _radiance_psnr(s, b.predict(s.wi, s.wo)) > 45.0
 
 
+def test_ggx_fit_holds_a_given_eta_per_texel_in_every_chunk():
+    """``AnisotropicGGX(eta=...)`` holds η per texel (here 1.6, the truth, in half the
+    texels and 6, beyond the free fit's range, in the others), across chunks: at the true
+    η the roughness and k_s are found as with η free; at the wrong one the fit is worse."""
+    m = _manifest()
+    gt = tabulate_material("ggx", 0.12, 0.35, rotation_deg=25.0, eta=1.6, ks=(0.4, 0.3, 0.2),
+                           albedo=(0.2, 0.3, 0.1), texels=(4, 4), pattern="checker", squares=2)
+    s = reference_samples(m, gt)
+    held = np.where(np.arange(s.wi.shape[1]) % 2 == 0, 1.6, 6.0)
+    b = AnisotropicGGX(eta=held, chunk=5).fit(s)
+    p, right = b.params_, held == 1.6
+    assert np.allclose(p["eta"], held)
+    lo, hi = np.minimum(p["alpha_u"], p["alpha_v"]), np.maximum(p["alpha_u"], p["alpha_v"])
+    assert np.allclose(lo[right], 0.12, rtol=0.05) and np.allclose(hi[right], 0.35, rtol=0.05)
+    assert np.allclose(p["ks"][right], [0.4, 0.3, 0.2], rtol=0.03)
+    assert b.rss_[~right].min() > 10 * b.rss_[right].max()
+
+
 def _ward_samples(texels=(4, 4), seed=0):
     """Samples made from Ward's formula itself, tangent rotations spread over [0, π)."""
     m = _manifest(texels)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fitter.eta_pool import material_clusters, pooled_eta
+from fitter.eta_pool import material_clusters, median_eta, pooled_eta
 from fitter.eta_search import eta_candidates
 from fitter.quality import bounded_parameters, flag_counts
 from microfacet.material import FIT_FLAGS
@@ -61,3 +61,24 @@ def test_bounded_parameters_flag_every_change():
     assert flags[2] == FIT_FLAGS["nonfinite"]
     assert flags[3] == FIT_FLAGS["no_fit"]
     assert flag_counts(flags)["ks_bounded"] == 1 and flag_counts(flags)["no_fit"] == 1
+
+
+def test_median_eta_is_each_clusters_median_and_ignores_the_range_ends():
+    """Each cluster takes the median of its usable texels' own η (in log(η − 1)): 30 % of
+    the texels at the end of the range (20) or at 1.2 do not move it far from the 70 %
+    near the truth, where a mean would; texels not usable do not count at all."""
+    rng = np.random.default_rng(1)
+    truth = np.array([1.5, 2.5])
+    labels = np.repeat([0, 1], 100)
+    eta = truth[labels] * np.exp(rng.normal(0.0, 0.03, 200))
+    eta[rng.permutation(100)[:30]] = 20.0
+    eta[100 + rng.permutation(100)[:30]] = 1.2
+    usable = np.ones(200, bool)
+    usable[:5] = False
+    eta[:5] = 1000.0
+    got, per = median_eta(eta, labels, usable)
+    assert np.allclose(got[labels == 0], per[0]["eta"]) and np.allclose(got[labels == 1], per[1]["eta"])
+    assert abs(per[0]["eta"] - 1.5) < 0.1 and abs(per[1]["eta"] - 2.5) < 0.15
+    assert per[0]["texels"] == 100 and per[0]["estimates_25_75"][1] > 1.5
+    mean = 1.0 + np.exp(np.log(eta[labels == 0][5:] - 1.0).mean())
+    assert abs(mean - 1.5) > 0.3                          # what the median is robust against

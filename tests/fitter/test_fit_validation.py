@@ -119,9 +119,27 @@ def test_two_views_of_a_ggx_texel_take_its_joint_fit(tmp_path):
     assert np.allclose(fit.albedo_[j], ALBEDO, atol=0.02)
     n = s.n_texels
     assert np.allclose(fit.tables_.reshape(n, -1) @ fit.grid.normalisation_weights, 1.0, rtol=1e-4)
-    fixed = PartialNDFFit(lobes=1, eta=1.5).fit(s)          # a pooled η: no joint candidate
-    assert not fixed.joint_.any()
+    fixed = PartialNDFFit(lobes=1, eta=1.5).fit(s)          # a fixed η alone: no joint candidate
+    assert not fixed.joint_.any() and not fixed.eta_determined_.any()
     assert FIT_FLAGS["joint_lobe"] == 128
+
+
+def test_at_a_held_eta_the_joint_fit_is_a_candidate_only_for_the_texels_given(tmp_path):
+    """The pipeline's refit holds the material's pooled η and offers the joint fit, at
+    that η, to the texels whose own joint fit determined η (``joint_texels``). At the true
+    η the joint fit is the model: the texels given take it with η exactly the held one
+    and k_s within a few per cent; the others cannot take it. At a held η of 3 (a Fresnel
+    rise the data do not have) the texels that take it keep that η, not one of their own."""
+    mat = tabulate_material("ggx", 0.2, 0.35, rotation_deg=30.0, eta=1.6, ks=0.4, albedo=ALBEDO, texels=(3, 3))
+    s = _two_view_samples(tmp_path, mat, (12, 12))
+    given = np.zeros(s.n_texels, bool)
+    given[:5] = True
+    fit = PartialNDFFit(lobes=1, eta=1.6, joint_texels=given).fit(s)
+    assert np.array_equal(fit.eta_determined_, given)
+    assert fit.joint_[given].sum() >= 3 and not fit.joint_[~given].any()
+    assert np.allclose(fit.eta_, 1.6) and np.allclose(fit.ks_[fit.joint_], 0.4, rtol=0.05)
+    off = PartialNDFFit(lobes=1, eta=3.0, joint_texels=np.ones(s.n_texels, bool)).fit(s)
+    assert np.allclose(off.eta_, 3.0)
 
 
 def test_two_views_give_the_table_the_measured_eta(tmp_path, monkeypatch):

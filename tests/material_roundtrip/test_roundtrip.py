@@ -156,7 +156,7 @@ def test_demo_rig_satin_held_out_lights_reach_40_db(tmp_path):
     neighbours (fitter.splat.fill_on_disk); filled in (ring, φ) index space they gave
     37-38 dB."""
     cfg = RoundTripConfig(rig_overrides=NO_BAR_DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
-                          pool_eta=True, progress=False)
+                          eta_pooling="likelihood", progress=False)
     held = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)["held_out_lights"]
     assert held[FIT]["psnr"] >= 40.0
     assert held[FIT]["psnr"] > max(held[n]["psnr"] for n in ("Ward iso", "Ward aniso", "GGX aniso")) + 10.0
@@ -171,7 +171,7 @@ def test_demo_rig_round_trip_of_the_dictionary_output(tmp_path):
     to_dictionary at K ≈ T is not stable: 39.33 dB at the pooled η 1.518, 40.51 dB at η
     1.54, 40.1 dB with the earlier median η.)"""
     cfg = RoundTripConfig(rig_overrides=NO_BAR_DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
-                          pool_eta=True, progress=False, dictionary=144)
+                          eta_pooling="likelihood", progress=False, dictionary=144)
     summary = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)
     held = summary["held_out_lights"]
     fit = Material.load(tmp_path / "rt" / "fit")
