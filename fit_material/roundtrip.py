@@ -49,9 +49,8 @@ def _common(f):
                           "(degrees; the sample must fit its image: up to 65° on the default rig); the fit "
                           "uses both, held-out lights are compared per camera"),
         lobes_option,
-        click.option("--eta-pooling", type=click.Choice(ETA_POOLING), default=None,
-                     help="how a material's texels share η (fit --eta-pooling)  [default: median; the "
-                          "demo: likelihood]"),
+        click.option("--eta-pooling", type=click.Choice(ETA_POOLING), default=RoundTripConfig.eta_pooling,
+                     show_default=True, help="how a material's texels share η (fit --eta-pooling)"),
         click.option("--pool-eta", "eta_pooling", flag_value="likelihood", help="--eta-pooling likelihood"),
         click.option("--per-texel-eta", "eta_pooling", flag_value="none", help="--eta-pooling none"),
         click.option("--dictionary", type=click.IntRange(min=1), default=None, metavar="K",
@@ -80,7 +79,7 @@ def _config(geometry, rig, capture, noise, second_camera, lobes, eta_pooling, di
     """The RoundTripConfig of the options in :func:`_common` (plus ``extra`` fields)."""
     cameras = None if second_camera is None else cameras_adding(second_camera, geometry, rig)
     return RoundTripConfig(geometry=geometry, rig=rig, capture=capture, noise=noise, cameras=cameras, lobes=lobes,
-                           eta_pooling=eta_pooling or RoundTripConfig.eta_pooling, dictionary=dictionary,
+                           eta_pooling=eta_pooling, dictionary=dictionary,
                            heldout_every=heldout_every, resolution=resolution, spp=spp,
                            reference_spp=reference_spp,
                            render=not no_render, export=export, progress=not quiet, **extra)
@@ -128,12 +127,9 @@ def roundtrip(gt, out, texels, **opts):
 @_common
 def demo(out, **opts):
     """The round trip on the embedded default ground truth (a procedural anisotropic
-    satin, scenes/default_gt.json), sized for a few minutes on 2 cores. The satin is one
-    material at every orientation and in the model's family, so its fit pools η by the
-    likelihood of its texels' misfits unless --eta-pooling is given. Its
-    rig is scenes/rig_two_cameras.json (cameras at 45° and 75°) unless --rig is given."""
-    if opts["eta_pooling"] is None:
-        opts["eta_pooling"] = "likelihood"
+    satin, scenes/default_gt.json), sized for a few minutes on 2 cores, with fit's
+    defaults. Its rig is scenes/rig_two_cameras.json (cameras at 45° and 75°) unless --rig
+    is given."""
     given = opts["rig"] is not None
     if not given and opts["geometry"] == "rig":
         opts["rig"] = str(DEMO_RIG_FILE)
