@@ -329,8 +329,7 @@ class PartialNDFFit:
         n, ok = c.ok.size, c.ok
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, r.start.eta[None])
         model, tables, ks, eta, diffuse = (held_out_choice(
-            self.grid, s, c, r, fres, lambda: self._tabulate(c, r.e, r.lobe, with_ratio=False)[:2],
-            lambda t: self._completed(c, t))
+            self.grid, s, c, r, fres, lambda: self._tabulate(c, r.e, r.lobe, with_ratio=False)[:2])
             if self.lobe_fallback else (np.full(n, TABLE, np.int8), r.tables, r.ks, r.start.eta, r.diffuse))
         fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None]) if (model == JOINT).any() else fres
         self.tables_[sel] = tables.reshape(n, *self.grid.shape)

@@ -11,11 +11,14 @@ fold, the lobe alone (ratio 1) predicts it too, and both errors are summed over 
 in image radiance (the sample's E error × F̂ n·i / (4 σ(i) σ(o))). A second
 parametric candidate is the texel's joint GGX fit (:mod:`fitter.joint_lobe`: a_d, k_s,
 α_u, α_v, ψ and η fitted together on the radiance), with several cameras and a free η. A texel
-whose table predicts worse than the better of the two on every fold takes it in its
-observed region (a candidate that wins some folds and loses others is a tie, and the
-table stays), with the flag ``parametric`` (:data:`microfacet.material.FIT_FLAGS`); its
-unobserved bins stay what the fit puts there (the lobe, then synthesis's completion).
-A texel that takes its joint fit takes its a_d, k_s and η too. The lobe itself is fitted to
+whose table predicts worse than the better of the two on every fold takes it (a
+candidate that wins some folds and loses others is a tie, and the table stays), with the
+flag ``parametric`` (:data:`microfacet.material.FIT_FLAGS`): the shape prior's lobe in its
+observed region, its unobserved bins what the fit puts there (the lobe, then synthesis's
+completion); the joint fit whole, with its a_d, k_s and η: it is a model of the whole NDF,
+fitted to every camera's radiance, and a completion fitted to other texels' tables,
+spliced onto it, changed its σ and its normalisation (on `paper_white`, 24² texels, 2.9 dB
+of held-out lights). The lobe itself is fitted to
 every fold: it has a handful of parameters against the table's thousands of bins, so its
 advantage from seeing the held-out fold is small, and it is the model the table must beat.
 
@@ -130,19 +133,16 @@ def with_lobe(parametric, r, lobe_tables, lobe_ks_y):
     return tables, np.where(parametric[:, None], lobe_ks_y[:, None] * colour, r.ks)
 
 
-def with_joint(joint, model, completed, weights, tables, ks, eta, diffuse):
+def with_joint(joint, model, joint_d, tables, ks, eta, diffuse):
     """Tables (N, size), k_s (N, 3), η (N,) and a_d/π (N, 3) with the texels ``joint``
-    taking their joint fit ``model`` (:mod:`fitter.joint_lobe`): its ``completed`` tables
-    (its D in the observed region), normalised with the grid's ``weights``, k_s scaled so
-    that k_s D stays what was fitted there, its η and albedo."""
+    taking their joint fit ``model`` (:mod:`fitter.joint_lobe`): its normalised tables
+    ``joint_d``, its k_s, η and albedo."""
     p, j = model.params_, joint[:, None]
-    norm = completed @ weights
-    completed = completed / np.maximum(norm, 1e-300)[:, None]
-    return (np.where(j, completed, tables), np.where(j, p["ks"] * norm[:, None], ks),
+    return (np.where(j, joint_d, tables), np.where(j, p["ks"], ks),
             np.where(joint, p["eta"], eta), np.where(j, p["albedo"] / np.pi, diffuse))
 
 
-def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
+def held_out_choice(grid, s, c, r, fresnel, lobe_tables):
     """Step 8 of :class:`fitter.partial.PartialNDFFit`: each texel's candidate
     (:func:`choose_model`) and the chunk's tables (N, size), k_s (N, 3), η (N,) and a_d/π
     (N, 3) with it. The joint fit ``c.joint`` is a candidate where the chunk has one
@@ -162,8 +162,6 @@ def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
     lobe_tables : callable
         () → the lobe's tables (N, size) and k_s luminance (N,), computed only if a
         texel takes its lobe.
-    completed : callable
-        Tables (N, size) → the same with the unobserved bins the fit keeps there.
     """
     errors, fit = table_errors(grid, c, r, fresnel), c.joint
     if fit is not None:
@@ -174,6 +172,6 @@ def held_out_choice(grid, s, c, r, fresnel, lobe_tables, completed):
     if (model == LOBE).any():
         tables, ks = with_lobe(model == LOBE, r, *lobe_tables())
     if (model == JOINT).any():
-        tables, ks, eta, diffuse = with_joint(model == JOINT, fit, completed(joint_tables(grid, fit)),
-                                              grid.normalisation_weights, tables, ks, eta, diffuse)
+        tables, ks, eta, diffuse = with_joint(model == JOINT, fit, joint_tables(grid, fit), tables, ks, eta,
+                                              diffuse)
     return model, tables, ks, eta, diffuse
