@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from fitter.partial import PartialNDFFit
+from fitter.partial import PartialNDFFit, refit
 from fitter.samples import extract_samples
 from fitter.validation import sample_folds
+from microfacet.analytic import make_ndf
 from microfacet.material import FIT_FLAGS
 from microfacet.procedural import tabulate_material
 from microfacet.reference import test_manifest, write_reference_capture
@@ -140,6 +141,23 @@ def test_at_a_held_eta_the_joint_fit_is_a_candidate_only_for_the_texels_given(tm
     assert np.allclose(fit.eta_, 1.6) and np.allclose(fit.ks_[fit.joint_], 0.4, rtol=0.05)
     off = PartialNDFFit(lobes=1, eta=3.0, joint_texels=np.ones(s.n_texels, bool)).fit(s)
     assert np.allclose(off.eta_, 3.0)
+
+
+def test_a_texel_that_takes_its_joint_fit_in_the_refit_takes_it_whole(tmp_path):
+    """The joint fit is a model of the whole NDF: in a refit, a texel that takes it keeps
+    its GGX in every bin, not the completed table's unobserved bins spliced on, so two
+    refits from very different completions give those texels the same tables and k_s."""
+    mat = tabulate_material("ggx", 0.2, 0.35, rotation_deg=30.0, eta=1.6, ks=0.4, albedo=ALBEDO, texels=(3, 3))
+    s = _two_view_samples(tmp_path, mat, (12, 12))
+    g = PartialNDFFit().grid
+    n = s.n_texels
+    fits = [refit(s, np.broadcast_to(g.tabulate(make_ndf("ggx", a)), (n, *g.shape)), lobes=1) for a in (0.05, 0.8)]
+    both = fits[0].joint_ & fits[1].joint_
+    assert both.sum() >= 3
+    np.testing.assert_allclose(fits[0].tables_[both], fits[1].tables_[both], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(fits[0].ks_[both], fits[1].ks_[both], rtol=1e-6)
+    unobserved = ~fits[0].observed_[both]
+    assert unobserved.any() and (fits[0].tables_[both][unobserved] > 0).mean() > 0.9
 
 
 def test_two_views_give_the_table_the_measured_eta(tmp_path, monkeypatch):
