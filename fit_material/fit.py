@@ -6,22 +6,11 @@ from pathlib import Path
 
 import click
 
-from fitter.eta_pool import ETA_POOLING
+from fitter.eta_pool import ETA_POOLING, pooled_eta_lines
 from fitter.pipeline import DEFAULT_ATOMS, DENSE_LIMIT, SchedulerUnreachable, WorkerDied, fit_capture
 from fitter.samples import summarize_exclusions
 
 from .options import grid_options, lobes_option
-
-
-def pooled_eta_lines(pooled) -> list[str]:
-    """One line per material whose texels share η (the provenance's ``pooled_eta``)."""
-    out = []
-    for label, c in (pooled or {}).items():
-        spread = (f", its texels' own estimates {c['estimates_25_75'][0]:.2f}–{c['estimates_25_75'][1]:.2f} "
-                  "(25th–75th percentile)" if "estimates_25_75" in c else "")
-        bound = ", at an end of the range (not determined by the data)" if c.get("at_bound") else ""
-        out.append(f"η of material {label}: {c['eta']:.3f} for {c['texels']} texels{spread}{bound}")
-    return out
 
 
 @click.command()

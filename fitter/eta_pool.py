@@ -162,3 +162,15 @@ def pool_estimates(res: dict, n_clusters: int = 1, seed: int = 0) -> tuple[np.nd
         raise ValueError("no texel could be fitted, so there is no η to pool")
     labels = material_clusters(material_features(res["albedo"], res["ks"]), n_clusters, seed)
     return median_eta(res["eta"], labels, ok)
+
+
+def pooled_eta_lines(pooled) -> list[str]:
+    """One line per material whose texels share η, from the per-cluster record of
+    :func:`pool_estimates` or :func:`pool_over_materials` (a fit's ``pooled_eta``)."""
+    out = []
+    for label, c in (pooled or {}).items():
+        spread = (f", its texels' own estimates {c['estimates_25_75'][0]:.2f}–{c['estimates_25_75'][1]:.2f} "
+                  "(25th–75th percentile)" if "estimates_25_75" in c else "")
+        bound = ", at an end of the range (not determined by the data)" if c.get("at_bound") else ""
+        out.append(f"η of material {label}: {c['eta']:.3f} for {c['texels']} texels{spread}{bound}")
+    return out

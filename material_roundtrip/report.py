@@ -9,6 +9,7 @@ from string import Template
 
 import numpy as np
 
+from fitter.eta_pool import pooled_eta_lines
 from microfacet.files import write_text_atomic
 
 from .export_stage import export_section
@@ -189,6 +190,7 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
     sections.append(("NDFs", nd, figures["ndf"]))
     sections.append(("BRDF slices", "", figures.get("slices", [])))
     eta = summary["fit_eta"]
+    pooled = "".join(f" {line}." for line in pooled_eta_lines(summary["fit"].get("pooled_eta")))
     dic = summary.get("fit_dictionary")
     dic = ("" if dic is None else f" The fit is written as a dictionary of {dic['atoms']} canonical NDFs with a "
            f"per-texel index and rotation (fit --dictionary), {dic['relative_error']:.1%} relative error "
@@ -196,7 +198,7 @@ def write_report(out: Path, summary: dict, figures: dict) -> None:
     sections.append(("Parameter maps", f"<p>Mean coverage of the fit {summary['coverage_mean']:.3f}; fitted η "
                      f"(5th/50th/95th percentile) {', '.join(f'{v:.3g}' for v in eta['percentiles_5_50_95'])}, "
                      f"{eta['fraction_below_1.1']:.0%} of the texels below 1.1 (where the normalised Fresnel "
-                     f"term rises steeply towards grazing angles).{dic}</p>" + _flags_html(summary),
+                     f"term rises steeply towards grazing angles).{pooled}{dic}</p>" + _flags_html(summary),
                      figures["maps"]))
     tim = html_table({"seconds": summary["timings_s"]}, list(summary["timings_s"]))
     sections.append(("Timings", tim, []))

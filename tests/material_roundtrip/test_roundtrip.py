@@ -157,9 +157,12 @@ def test_demo_rig_satin_held_out_lights_reach_40_db(tmp_path):
     37-38 dB."""
     cfg = RoundTripConfig(rig_overrides=NO_BAR_DEMO_RIG, texels=(12, 12), capture="closed-form", render=False,
                           eta_pooling="likelihood", progress=False)
-    held = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)["held_out_lights"]
+    summary = run_roundtrip(str(DEFAULT_GT), tmp_path / "rt", cfg)
+    held = summary["held_out_lights"]
     assert held[FIT]["psnr"] >= 40.0
     assert held[FIT]["psnr"] > max(held[n]["psnr"] for n in ("Ward iso", "Ward aniso", "GGX aniso")) + 10.0
+    eta = summary["fit"]["pooled_eta"][0]["eta"]                # the material's η, said in the report
+    assert abs(eta - 1.5) < 0.05 and f"η of material 0: {eta:.3f}" in (tmp_path / "rt" / "index.html").read_text()
 
 
 def test_demo_rig_round_trip_of_the_dictionary_output(tmp_path):
