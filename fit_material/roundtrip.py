@@ -13,7 +13,7 @@ from pathlib import Path
 
 import click
 
-from fitter.eta_pool import ETA_POOLING
+from fitter.eta_pool import ETA_POOLING, pooled_eta_lines
 from material_roundtrip.config import (DEFAULT_GT, DEMO_RIG, DEMO_RIG_FILE, DEMO_TEXELS, RoundTripConfig,
                                        cameras_adding, parse_second_camera)
 from material_roundtrip.report import format_table, noise_floor_line, reciprocity_line
@@ -91,7 +91,8 @@ def _run(gt, out, config: RoundTripConfig) -> dict:
     click.echo("")
     click.echo(f"PSNR (dB) against the ground truth ({summary['ground_truth_name']}):")
     click.echo(format_table(summary["psnr_table"]))
-    for line in (noise_floor_line(summary), reciprocity_line(summary)):
+    pooled = pooled_eta_lines(summary["fit"].get("pooled_eta"))
+    for line in (noise_floor_line(summary), reciprocity_line(summary), *pooled):
         if line:
             click.echo(line)
     if "export" in summary:

@@ -361,6 +361,7 @@ def test_two_camera_closed_form_round_trip(tmp_path):
     assert res.exit_code == 0, res.output
     two = json.loads((out / "report.json").read_text())
     assert two["config"]["cameras"][0] == {} and two["config"]["cameras"][1]["elevation_deg"] == 70.0
+    assert "η of material 0:" in res.output and two["fit"]["pooled_eta"]["0"]["texels"] == 64   # two views: pooled
     assert two["lights"] == {"fit": 2 * one["lights"]["fit"], "held_out": 2 * one["lights"]["held_out"]}
     per = two["held_out_lights_per_camera"]
     assert len(per) == 2 and list(per)[0] == "camera 0"
