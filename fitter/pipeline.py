@@ -224,13 +224,16 @@ class FitResult:
     stats: dict
 
 
-def _texel_maps(res, w, h, confidence=None) -> dict:
+def _texel_maps(res, w, h, confidence=None, pooled=False) -> dict:
     """k_s, η, albedo (of a stage's result), held to physics with their flags
     (:func:`fitter.quality.bounded_parameters`), the fit's residual and synthesis
-    ``confidence`` as the material's (H, W) maps."""
+    ``confidence`` as the material's (H, W) maps. With η ``pooled`` per material, the
+    texels whose own joint fit did not determine η are flagged ``eta_pooled``."""
     ks, albedo, eta, flags = bounded_parameters(res["ks"], res["albedo"], res["eta"], res["ok"], res["residual"])
     flags |= np.where(np.asarray(res["parametric"], bool), FIT_FLAGS["parametric"], 0)
     flags |= np.where(np.asarray(res["joint"], bool), FIT_FLAGS["joint_lobe"], 0)
+    if pooled:
+        flags |= np.where(np.asarray(res["eta_determined"], bool), 0, FIT_FLAGS["eta_pooled"])
     residual = np.nan_to_num(np.asarray(res["residual"], np.float64), nan=0.0, posinf=0.0)
     return dict(ks=ks.reshape(h, w, 3), eta=eta.reshape(h, w), albedo=albedo.reshape(h, w, 3),
                 fit_residual=residual.reshape(h, w), fit_flags=flags.reshape(h, w),
@@ -422,7 +425,7 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
     elif pooled:
         res = run("pooled")
         stages += ["fit at the pooled η"]
-    maps = _texel_maps(res, w, h, confidence)
+    maps = _texel_maps(res, w, h, confidence, pooled)
     provenance = {
         "source": "fit-material fit", "capture": str(capture), "stages": stages,
         "options": options, "fallback": None if synthesis else FALLBACK,

@@ -58,6 +58,7 @@ FIT_FLAGS = {
     "nonfinite": 32,         # a value was NaN or Inf and was replaced
     "parametric": 64,        # its own lobe predicted its held-out samples better than its table
     "joint_lobe": 128,       # that lobe is its joint GGX fit, with the fit's own a_d, k_s and η
+    "eta_pooled": 256,       # its own data did not determine η: it took its material's (pooled)
 }
 
 #: Relative residual (RMS of the model's error over RMS of the samples) above which a

@@ -102,6 +102,11 @@ def test_with_two_cameras_a_material_shares_the_median_of_its_texels_eta(two_cam
     assert np.isclose(pooled["eta"], 1.0 + np.exp(np.median(np.log(own - 1.0))))
     assert np.allclose(r.material.eta, np.float32(pooled["eta"])) and abs(pooled["eta"] - 1.6) < 0.1
     assert r.material.provenance["stages"] == ["partial fit", "synthesis", "refit"]
+    # texels whose own joint fit did not determine η say so; a joint texel's was determined
+    flags = r.material.fit_flags
+    pooled_texels = (flags & FIT_FLAGS["eta_pooled"]) > 0
+    assert r.material.provenance["fit_flags"]["eta_pooled"] == pooled_texels.sum() < 9
+    assert not (pooled_texels & ((flags & FIT_FLAGS["joint_lobe"]) > 0)).any()
     assert np.all((r.material.ks >= 0) & (r.material.ks <= 1)) and np.abs(r.material.ks / 0.3 - 1).max() < 0.1
     out = tmp_path / "cli"
     code, stdout, _ = _run(["fit", str(two_camera_capture), "-o", str(out), "--no-synthesis"], capsys)
