@@ -12,7 +12,8 @@ import pytest
 import fitter.pipeline as pipeline
 import fitter.sample_cache as sample_cache
 from fit_material.main import main
-from microfacet.capture import CaptureImage, Manifest
+from capture_util import write_two_camera_capture
+from microfacet.capture import Manifest
 from microfacet.material import FIT_FLAGS, Material
 from microfacet.procedural import tabulate_material
 from microfacet.reference import test_manifest, write_reference_capture
@@ -78,18 +79,9 @@ def test_pool_eta_gives_the_material_one_eta(capture, tmp_path, capsys):
 def two_camera_capture(tmp_path_factory):
     """A GGX material (η = 1.6) in a checker of orientations, from the 45° camera and a
     steep one (15° from the normal, opposite azimuth)."""
-    folder = tmp_path_factory.mktemp("two_cameras")
-    base = test_manifest(texels=(3, 3), lights=(12, 12))
-    steep = test_manifest(texels=(3, 3), lights=(12, 12), camera_theta_deg=15.0, camera_phi_deg=180.0).camera
-    images = [CaptureImage(im.file.replace(".exr", f"_c{c}.exr"), im.led, im.gantry_mm, im.light_position,
-                           im.intensity, im.exposure_s, c) for im in base.images for c in (0, 1)]
-    m = Manifest(cameras=[base.camera, steep], sample=base.sample, images=images, rig=base.rig)
     mat = tabulate_material("ggx", 0.2, 0.35, rotation_deg=30, eta=1.6, ks=0.3, albedo=(0.4, 0.3, 0.2),
                             texels=(3, 3), pattern="checker", squares=2)
-    for k in (0, 1):
-        write_reference_capture(folder, m.for_camera(k), mat)
-    m.save(folder)
-    return folder
+    return write_two_camera_capture(tmp_path_factory.mktemp("two_cameras"), mat, (3, 3), (12, 12))
 
 
 def test_with_two_cameras_a_material_shares_the_median_of_its_texels_eta(two_camera_capture, tmp_path, capsys):

@@ -150,18 +150,10 @@ def test_a_two_camera_fit_pools_eta_on_the_cluster_as_in_one_process(cluster, tm
     """Two cameras: the refit holds the pooled η and takes per-texel options (the η map,
     the texels offered their joint fit) cut to each chunk; on the cluster its arrays are
     those of one process."""
-    from microfacet.capture import CaptureImage, Manifest
-    folder = tmp_path / "two"
-    base = test_manifest(texels=(4, 4), lights=(8, 8))
-    steep = test_manifest(texels=(4, 4), lights=(8, 8), camera_theta_deg=15.0, camera_phi_deg=180.0).camera
-    images = [CaptureImage(im.file.replace(".exr", f"_c{c}.exr"), im.led, im.gantry_mm, im.light_position,
-                           im.intensity, im.exposure_s, c) for im in base.images for c in (0, 1)]
-    m = Manifest(cameras=[base.camera, steep], sample=base.sample, images=images, rig=base.rig)
+    from capture_util import write_two_camera_capture
     mat = tabulate_material("ggx", 0.2, 0.35, rotation_deg=30, eta=1.6, ks=0.3, albedo=(0.4, 0.3, 0.2),
                             texels=(4, 4), pattern="checker", squares=2)
-    for k in (0, 1):
-        write_reference_capture(folder, m.for_camera(k), mat)
-    m.save(folder)
+    folder = write_two_camera_capture(tmp_path / "two", mat, (4, 4), (8, 8))
     one = fit_capture(folder, tmp_path / "one", chunk=4, progress=False).material
     c, _ = cluster
     two = fit_capture(folder, tmp_path / "two_m", chunk=4, scheduler=c.scheduler_address, progress=False).material

@@ -7,11 +7,12 @@ import pytest
 import fitter.sample_cache as sample_cache
 from fitter.sample_cache import REPORT, cached_samples, write_sample_cache
 from fitter.samples import extract_samples, summarize_exclusions
-from microfacet.capture import CaptureImage, Manifest
+from capture_util import two_camera_manifest
+from microfacet.capture import Manifest
 from microfacet.errors import FormatError
 from microfacet.exr import read_channel, write_exr
 from microfacet.procedural import tabulate_material
-from microfacet.reference import test_manifest, write_reference_capture
+from microfacet.reference import write_reference_capture
 
 TEXELS = (6, 5)
 LEDS = {"count": 8, "pitch_mm": 5.0, "bar_width_mm": 3.0, "bar_thickness_mm": 2.0, "bar_margin_mm": 5.0}
@@ -22,11 +23,7 @@ def capture(tmp_path_factory):
     """Two cameras (45° and 15° from the normal, the steep one behind the LED bar for some
     lights), one image missing, half of another NaN, and camera 0 saturating."""
     folder = tmp_path_factory.mktemp("two_cameras")
-    base = test_manifest(texels=TEXELS, lights=(21, 2))
-    steep = test_manifest(texels=TEXELS, lights=(21, 2), camera_theta_deg=15.0, camera_phi_deg=180.0).camera
-    images = [CaptureImage(im.file.replace(".exr", f"_c{c}.exr"), im.led, im.gantry_mm, im.light_position,
-                           im.intensity, im.exposure_s, c) for im in base.images for c in (0, 1)]
-    m = Manifest(cameras=[base.camera, steep], sample=base.sample, images=images, rig={"leds": LEDS})
+    m = two_camera_manifest(TEXELS, (21, 2), rig={"leds": LEDS})
     mat = tabulate_material("ggx", 0.2, 0.3, rotation_deg=20, eta=1.5, ks=0.2, albedo=(0.4, 0.3, 0.2),
                             texels=TEXELS, pattern="concentric")
     for k in (0, 1):
