@@ -50,14 +50,18 @@ def ggx_diffuse(samples: TexelSamples, albedo=None):
     whose rigid lobe separates a broad lobe from the diffuse part where the fixed point
     of :func:`prior_diffuse` moves a_d only slowly (from a percentile start, k_s of an
     α = 0.7 GGX was 27 % off after the iterations; see also :func:`hold_broad`).
-    ``albedo`` (N, 3): that fit's, where it was made already."""
-    if albedo is None:
-        albedo = AnisotropicGGX().fit(samples).params_["albedo"]
+    ``albedo`` (N, 3): that fit's where it was made already, NaN where not (fitted here)."""
+    albedo = np.full((samples.n_texels, 3), np.nan) if albedo is None else np.array(albedo, np.float64)
+    todo = np.flatnonzero(np.isnan(albedo).any(-1))
+    if todo.size:
+        albedo[todo] = AnisotropicGGX().fit(samples if todo.size == samples.n_texels
+                                            else samples.subset(todo)).params_["albedo"]
     return np.maximum(np.nan_to_num(albedo / np.pi), 0.0)
 
 
 def initial_diffuse(samples: TexelSamples, rho, valid, single, ggx, current=None,
-                    percentile: float = 5.0, use_ggx: bool = True, fitted: AnisotropicGGX | None = None):
+                    percentile: float = 5.0, use_ggx: bool = True, fitted: AnisotropicGGX | None = None,
+                    fitted_texels=None):
     """a_d/π to start from (N, 3), and the GGX albedo ``ggx`` (N, 3; NaN where not fitted)
     with the ``single`` texels' filled in. For texels whose prior is a ``single`` lobe,
     with ``use_ggx`` (``diffuse_start`` "ggx"): the albedo of a per-texel anisotropic GGX
@@ -67,15 +71,20 @@ def initial_diffuse(samples: TexelSamples, rho, valid, single, ggx, current=None
     (end of round 0); a GGX start before the choice misleads it on satin texels.
     ``fitted``: that GGX fit of every texel of ``samples`` where it was made already (the
     chunk's joint fit, :mod:`fitter.joint_lobe`; each texel's fit is its own, so it is
-    the ``single`` texels' fit too)."""
+    the ``single`` texels' fit too), taken for the texels ``fitted_texels`` (N,) bool
+    (None: every texel); the others get a fit of their own, so that no texel's start
+    depends on which texels share its chunk."""
     if current is None:
         current = percentile_diffuse(rho, valid, percentile)
     d = np.maximum(np.nan_to_num(current), 0.0)
     if use_ggx and np.any(single):
         ggx = ggx.copy()
         sel = np.flatnonzero(single)
-        d[single] = ggx[single] = ggx_diffuse(samples.subset(sel),
-                                              None if fitted is None else fitted.params_["albedo"][sel])
+        made = None
+        if fitted is not None:
+            take = np.ones(len(sel), bool) if fitted_texels is None else np.asarray(fitted_texels, bool)[sel]
+            made = np.where(take[:, None], fitted.params_["albedo"][sel], np.nan)
+        d[single] = ggx[single] = ggx_diffuse(samples.subset(sel), made)
     return d, ggx
 
 

@@ -253,9 +253,12 @@ class PartialNDFFit:
         """Round 0: η = ETA_START (or the fixed one), σ from ``init`` or the completed
         tables (else σ = 1), the first a_d."""
         n, g = c.ok.size, self.grid
+        # At a held η the joint fit is not the free fit a texel's start comes from, so only
+        # its candidates take it (the others' start does not depend on their chunk-mates).
         diffuse, ggx = initial_diffuse(s, c.rho, c.valid, np.full(n, self.lobes == 1), np.full((n, 3), np.nan),
                                        percentile=self.diffuse_percentile,
-                                       use_ggx=self.diffuse_start == "ggx", fitted=c.joint)
+                                       use_ggx=self.diffuse_start == "ggx", fitted=c.joint,
+                                       fitted_texels=None if fixed_eta is None else c.joint_candidates)
         tables = c.base if self.init is None else np.broadcast_to(
             g.normalise(np.asarray(self.init, np.float64).reshape(-1, g.size)), (n, g.size))
         eta = _measured_eta(c, np.full(n, ETA_START)) if fixed_eta is None else np.array(fixed_eta, np.float64)

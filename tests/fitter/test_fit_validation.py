@@ -143,6 +143,22 @@ def test_at_a_held_eta_the_joint_fit_is_a_candidate_only_for_the_texels_given(tm
     assert np.allclose(off.eta_, 3.0)
 
 
+def test_at_a_held_eta_a_texel_not_given_fits_as_if_its_chunk_mates_were_not(tmp_path):
+    """At a held η the joint fit runs for the chunk as soon as one texel is given; a texel
+    not given still starts from its own free GGX fit, so its result is the same whether
+    its chunk-mates are given or not. (The stopping test is a mean over the chunk, so the
+    rounds are fixed here: ``tol`` 0.)"""
+    mat = tabulate_material("ggx", 0.2, 0.35, rotation_deg=30.0, eta=1.6, ks=0.4, albedo=ALBEDO, texels=(3, 3))
+    s = _two_view_samples(tmp_path, mat, (12, 12))
+    given = np.zeros(s.n_texels, bool)
+    given[:4] = True
+    with_mates, alone = (PartialNDFFit(lobes=1, eta=2.0, joint_texels=g, tol=0.0, max_iter=6).fit(s)
+                         for g in (given, np.zeros(s.n_texels, bool)))
+    rest = ~given
+    for name in ("tables_", "ks_", "albedo_", "eta_"):
+        np.testing.assert_array_equal(getattr(with_mates, name)[rest], getattr(alone, name)[rest], err_msg=name)
+
+
 def test_a_texel_that_takes_its_joint_fit_in_the_refit_takes_it_whole(tmp_path):
     """The joint fit is a model of the whole NDF: in a refit, a texel that takes it keeps
     its GGX in every bin, not the completed table's unobserved bins spliced on, so two
