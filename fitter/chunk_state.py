@@ -1,6 +1,7 @@
 """What the per-texel fit of a chunk (:class:`fitter.partial.PartialNDFFit`) passes
 between its steps: the inputs no iteration changes (:class:`ChunkInputs`), what a round
-starts from (:class:`Start`) and what it leaves (:class:`Round`). Nothing else passes
+starts from (:class:`Start`) and what it leaves (:class:`Round`), and the per-texel
+options each chunk is given its part of (:func:`per_texel_options`). Nothing else passes
 from one round to the next."""
 from __future__ import annotations
 
@@ -68,3 +69,14 @@ class Round:
     e: np.ndarray           # (Q, N) E = P / F̂ = k_s D at the samples
     prior_s: np.ndarray     # (Q, N) the prior's E at the samples
     changes: np.ndarray     # mean relative change of the tables, per iteration
+
+
+def per_texel_options(fit, n: int) -> dict:
+    """``fit``'s per-texel options as (n, ...) arrays (None where not given; the joint
+    texels only with a fixed η), for :class:`fitter.partial.PartialNDFFit` to cut per
+    chunk."""
+    def texels(v, dtype, shape=()):
+        return None if v is None else np.broadcast_to(np.asarray(v, dtype), (n, *shape))
+    eta = texels(fit.eta, np.float64)
+    return {"eta": eta, "joint_texels": None if eta is None else texels(fit.joint_texels, bool),
+            "held_albedo": texels(fit.held_albedo, np.float64, (3,))}

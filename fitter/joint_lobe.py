@@ -23,7 +23,7 @@ from microfacet import analytic, ops
 from microfacet.grid import NDFGrid, rotate_z
 
 from .baselines import GGX_ETA_RANGE, AnisotropicGGX
-from .samples import TexelSamples
+from .samples import TexelSamples, several_cameras
 
 
 def fit_joint_lobe(samples: TexelSamples, valid, eta=None) -> AnisotropicGGX:
@@ -71,3 +71,19 @@ def joint_tables(grid: NDFGrid, model: AnisotropicGGX) -> np.ndarray:
     d = np.maximum(np.nan_to_num(d), 0.0)
     norm = d @ grid.normalisation_weights
     return d / np.maximum(norm, 1e-300)[:, None]
+
+
+def chunk_joint_fit(s: TexelSamples, valid, fixed_eta, joint_texels):
+    """The chunk's joint GGX fit (:mod:`fitter.joint_lobe`; several cameras) and the texels
+    (N,) for which it is a candidate: at a free η, where it determines η; at a fixed
+    one, ``joint_texels`` (None: no joint fit)."""
+    n = valid.shape[1]
+    if not several_cameras(s.camera) or (fixed_eta is not None and (joint_texels is None or not joint_texels.any())):
+        return None, np.zeros(n, bool)
+    joint = fit_joint_lobe(s, valid, fixed_eta)
+    return joint, eta_determined(joint) if fixed_eta is None else np.asarray(joint_texels, bool)
+
+
+def measured_eta(c, eta):
+    """A copy of ``eta`` (N,) with the joint fit's η where it determines η."""
+    return np.where(c.joint_candidates, c.joint.params_["eta"], eta) if c.joint is not None else np.array(eta)

@@ -41,7 +41,7 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from . import lobe_kernels
-from .chunk_state import ChunkInputs, Round, Start
+from .chunk_state import ChunkInputs, Round, Start, per_texel_options
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
 from .prior import LobeFit, bin_features, fit_prior, noise_misfit, signal_weight, slope_features
@@ -49,8 +49,8 @@ from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
 from .splat import FILL_RASTER, Splat, disk_stencil, observed_region, splat_and_fill
-from .joint_lobe import eta_determined, fit_joint_lobe
-from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds, several_cameras
+from .joint_lobe import chunk_joint_fit, measured_eta
+from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
 
 #: η held during round 0 (a common dielectric).
 ETA_START = 1.5
@@ -79,6 +79,11 @@ class PartialNDFFit:
         With a fixed ``eta`` and several cameras: the texels whose joint GGX fit, at that
         η, is a candidate of step 8 (the pipeline's refit gives those whose own joint fit
         determined η); None: no joint fit at a fixed η.
+    held_albedo : None or (N, 3) array
+        a_d held through the fit where a row is finite (NaN: fitted). The pipeline's
+        refit gives the partial fit's a_d where that fit held it at the GGX albedo
+        (``albedo_held_``, :func:`fitter.diffuse.hold_broad`), which a refit of one round
+        would not do again.
     min_samples : int
         Valid samples a texel needs to be fitted.
     lobes : int or "auto"
@@ -112,6 +117,8 @@ class PartialNDFFit:
         The texel's parameters; ``ok_``: it had enough samples.
     lobe_, lobe_count_ : (N, K, 6), (N,)
         Fallback lobe coefficients (of k_s D; K = 2 for "auto"); lobes each texel uses.
+    albedo_held_ : (N,) bool
+        The texels whose a_d was held at their GGX albedo (:func:`fitter.diffuse.hold_broad`).
     history_ : array
         Mean relative change of the tables per iteration (all rounds in sequence).
     phase_histories_ : list
@@ -134,7 +141,7 @@ class PartialNDFFit:
     def __init__(self, grid: NDFGrid = DEFAULT_GRID, max_iter: int = 30, tol: float = 1e-4,
                  diffuse_percentile: float = 5.0, n_eta: int = 16, chunk: int = 2048,
                  raster: int = 32, close: int = 1, init=None, eta=None, joint_texels=None,
-                 min_samples: int = 16,
+                 held_albedo=None, min_samples: int = 16,
                  lobes: int | str = 1, sweeps: int = 10, warm_sweeps: int = 6,
                  dim_fraction: float = 0.25, eta_rounds: int = 2, diffuse: str = "prior",
                  eta_tolerance: float = ETA_TOLERANCE, eta_misfit: bool = False,
@@ -143,6 +150,7 @@ class PartialNDFFit:
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
         self.raster, self.close, self.init, self.eta = raster, close, init, eta
         self.joint_texels = joint_texels
+        self.held_albedo = held_albedo
         self.min_samples, self.lobes = min_samples, lobes
         self.sweeps, self.warm_sweeps = sweeps, warm_sweeps
         self.dim_fraction, self.eta_rounds, self.diffuse = dim_fraction, eta_rounds, diffuse
@@ -158,6 +166,11 @@ class PartialNDFFit:
             raise ValueError(f"diffuse must be 'prior' or 'percentile', got {self.diffuse!r}")
         if self.diffuse_start not in ("ggx", "percentile"):
             raise ValueError(f"diffuse_start must be 'ggx' or 'percentile', got {self.diffuse_start!r}")
+        if self.held_albedo is not None:
+            held = np.asarray(self.held_albedo, np.float64).reshape(-1, 3)
+            inside = ((held >= 0.0) & (held <= 1.0)).all(1)        # False wherever NaN
+            if not np.all(inside | np.isnan(held).all(1)):
+                raise ValueError("held_albedo must be in [0, 1] per texel, or NaN in all 3 channels where not held")
 
     # -- public -------------------------------------------------------------------------
     def fit(self, samples: TexelSamples, base_tables=None) -> PartialNDFFit:
@@ -190,9 +203,8 @@ class PartialNDFFit:
         self.eta_determined_ = np.zeros(n, bool)
         self.eta_misfit_ = np.zeros((n, self.n_eta if self.eta_misfit else 0))
         histories, self.phase_histories_ = [], []
-        fixed = None if self.eta is None else np.broadcast_to(np.asarray(self.eta, np.float64), (n,))
-        joint_texels = None if fixed is None or self.joint_texels is None else np.broadcast_to(
-            np.asarray(self.joint_texels, bool), (n,))
+        self.albedo_held_ = np.zeros(n, bool)
+        per_texel = per_texel_options(self, n)
         starts = range(0, n, self.chunk)
         if self.progress:
             from tqdm import tqdm
@@ -201,8 +213,7 @@ class PartialNDFFit:
             sel = slice(a, min(a + self.chunk, n))
             base = None if base_tables is None else np.asarray(base_tables)[sel]
             histories.append(self._fit_chunk(samples.subset(sel), sel, base,
-                                             None if fixed is None else fixed[sel],
-                                             None if joint_texels is None else joint_texels[sel]))
+                                             {k: None if v is None else v[sel] for k, v in per_texel.items()}))
         m = max(len(h) for h in histories)
         w = np.array([min(self.chunk, n - a) for a in range(0, n, self.chunk)], float)
         padded = np.array([np.pad(h, (0, m - len(h))) for h in histories])
@@ -211,13 +222,15 @@ class PartialNDFFit:
         return self
 
     # -- one chunk ------------------------------------------------------------------------
-    def _fit_chunk(self, s: TexelSamples, sel, base_tables, fixed_eta, joint_texels=None):
+    def _fit_chunk(self, s: TexelSamples, sel, base_tables, texel: dict):
         """Rounds of [η search (except in round 0), then the σ/D fixed-point iteration at
         that η until the tables change by less than ``tol``]. η is held during each
         iteration: searching it while σ, a_d and the lobes are still moving lets the
-        search wander into wrong (η, lobe) basins."""
-        c = self._prepare(s, base_tables, fixed_eta, joint_texels)
-        rounds = [self._round(c, self._first_start(s, c, fixed_eta))]
+        search wander into wrong (η, lobe) basins. ``texel``: the chunk's per-texel
+        options (:func:`fitter.chunk_state.per_texel_options`)."""
+        fixed_eta = texel["eta"]
+        c = self._prepare(s, base_tables, fixed_eta, texel["joint_texels"])
+        rounds = [self._round(c, self._first_start(s, c, texel))]
         for k in range(0 if fixed_eta is not None else self.eta_rounds):
             rounds.append(self._round(c, self._next_start(s, c, rounds[-1], first=(k == 0))))
         self._store(sel, s, c, rounds[-1])
@@ -236,7 +249,7 @@ class PartialNDFFit:
         feats, cos4 = slope_features(h)
         idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
         splat = Splat((idx, w), g.size)
-        joint, candidates = _joint_fit(s, valid, fixed_eta, joint_texels)
+        joint, candidates = chunk_joint_fit(s, valid, fixed_eta, joint_texels)
         return ChunkInputs(
             rho=s.rho.astype(np.float64), valid=valid, cos_d=cos_d, cos_i=np.maximum(wi[..., 2], 0.0),
             feats_t=np.ascontiguousarray(feats.transpose(1, 0, 2)), feats_q=feats, cos4=cos4,
@@ -249,20 +262,24 @@ class PartialNDFFit:
             folds=sample_folds(valid.shape[0], s.camera),
             joint=joint, joint_candidates=candidates)
 
-    def _first_start(self, s: TexelSamples, c: ChunkInputs, fixed_eta) -> Start:
+    def _first_start(self, s: TexelSamples, c: ChunkInputs, texel: dict) -> Start:
         """Round 0: η = ETA_START (or the fixed one), σ from ``init`` or the completed
-        tables (else σ = 1), the first a_d."""
-        n, g = c.ok.size, self.grid
+        tables (else σ = 1), the first a_d (``held_albedo`` where given)."""
+        n, g, fixed_eta = c.ok.size, self.grid, texel["eta"]
         # At a held η the joint fit is not the free fit a texel's start comes from, so only
         # its candidates take it (the others' start does not depend on their chunk-mates).
         diffuse, ggx = initial_diffuse(s, c.rho, c.valid, np.full(n, self.lobes == 1), np.full((n, 3), np.nan),
                                        percentile=self.diffuse_percentile,
                                        use_ggx=self.diffuse_start == "ggx", fitted=c.joint,
                                        fitted_texels=None if fixed_eta is None else c.joint_candidates)
+        held = texel["held_albedo"]
+        hold = np.zeros(n, bool) if held is None else ~np.isnan(held).any(-1)
+        if hold.any():
+            diffuse = np.where(hold[:, None], np.nan_to_num(held) / np.pi, diffuse)
         tables = c.base if self.init is None else np.broadcast_to(
             g.normalise(np.asarray(self.init, np.float64).reshape(-1, g.size)), (n, g.size))
-        eta = _measured_eta(c, np.full(n, ETA_START)) if fixed_eta is None else np.array(fixed_eta, np.float64)
-        return Start(eta, None, ggx, np.zeros(n, bool), diffuse, tables, None, None)
+        eta = measured_eta(c, np.full(n, ETA_START)) if fixed_eta is None else np.array(fixed_eta, np.float64)
+        return Start(eta, None, ggx, hold, diffuse, tables, None, None)
 
     def _next_start(self, s: TexelSamples, c: ChunkInputs, r: Round, first: bool) -> Start:
         """The round after ``r``: η searched (on a coarse grid after round 0, ``first``)
@@ -277,7 +294,8 @@ class PartialNDFFit:
                 if counts is not None:
                     diffuse, ggx = initial_diffuse(s, c.rho, c.valid, single, ggx, diffuse,
                                                    use_ggx=self.diffuse_start == "ggx", fitted=c.joint)
-                hold, diffuse = hold_broad(r.lobe, single, diffuse, ggx)
+                broad, free = hold_broad(r.lobe, single, diffuse, ggx)
+                hold, diffuse = hold | broad, np.where(hold[:, None], r.diffuse, free)   # held_albedo stays
                 _, _, p = _specular(c, diffuse, *r.sigma)
         floor = noise_misfit(r.e, r.prior_s, signal_weight(c.valid, r.e))
         return Start(self._search_eta(c, r, p, counts, floor, first), counts, ggx, hold, diffuse, r.tables,
@@ -286,10 +304,10 @@ class PartialNDFFit:
     def _search_eta(self, c: ChunkInputs, r: Round, p, counts, floor, first: bool):
         """η per texel by the rule of :func:`fitter.eta_search.search_eta` (the prior's misfit
         over η from ``r``'s P = ``p``), searched only where the joint fit did not determine
-        η; the others take the joint fit's (:func:`_measured_eta`). Each texel's search is
-        its own, so leaving texels out changes nothing for the rest."""
+        η; the others take the joint fit's (:func:`fitter.joint_lobe.measured_eta`). Each
+        texel's search is its own, so leaving texels out changes nothing for the rest."""
         todo = np.flatnonzero(~c.joint_candidates)
-        eta = _measured_eta(c, r.start.eta)
+        eta = measured_eta(c, r.start.eta)
         if todo.size == 0:
             return eta
         every = todo.size == c.ok.size          # no copies of the chunk's arrays then
@@ -343,6 +361,7 @@ class PartialNDFFit:
         self.ks_[sel] = np.where(ok[:, None], ks, 0.0)
         self.eta_[sel] = np.where(ok, eta, ETA_START)
         self.albedo_[sel] = np.clip(np.pi * diffuse, 0.0, 1.0)
+        self.albedo_held_[sel] = r.start.hold & (model != JOINT)
         self.ok_[sel] = ok
         self.lobe_[sel] = r.lobe.beta
         self.lobe_count_[sel] = r.lobe.counts if r.lobe.counts is not None else np.full(n, r.lobe.beta.shape[1])
@@ -406,22 +425,6 @@ class PartialNDFFit:
         return tables, ks_y, prior_s
 
 
-def _joint_fit(s: TexelSamples, valid, fixed_eta, joint_texels):
-    """The chunk's joint GGX fit (:mod:`fitter.joint_lobe`; several cameras) and the texels
-    (N,) for which it is a candidate: at a free η, where it determines η; at a fixed
-    one, ``joint_texels`` (None: no joint fit)."""
-    n = valid.shape[1]
-    if not several_cameras(s.camera) or (fixed_eta is not None and (joint_texels is None or not joint_texels.any())):
-        return None, np.zeros(n, bool)
-    joint = fit_joint_lobe(s, valid, fixed_eta)
-    return joint, eta_determined(joint) if fixed_eta is None else np.asarray(joint_texels, bool)
-
-
-def _measured_eta(c: ChunkInputs, eta):
-    """A copy of ``eta`` (N,) with the joint fit's η where it determines η."""
-    return np.where(c.joint_candidates, c.joint.params_["eta"], eta) if c.joint is not None else np.array(eta)
-
-
 def _specular(c: ChunkInputs, diffuse, sig_i, sig_o):
     """ρ_s (Q, N, 3), its luminance Y and P = 4 Y σ(i) σ(o) = k_s F̂ D at the samples
     (docs/method.md §5.3-5.4)."""
@@ -438,8 +441,9 @@ def _relative_change(tables, previous) -> float:
 def refit(samples: TexelSamples, completed_tables, grid: NDFGrid = DEFAULT_GRID,
           **kwargs) -> PartialNDFFit:
     """Method.md §5 step 5 after synthesis: σ from the completed tables (then from the
-    updated ones); the observed bins, k_s, η and a_d re-fitted; the unobserved bins from
-    the completed tables, scaled to the observed ones.
+    updated ones); the observed bins, k_s and a_d re-fitted (η too unless ``eta`` holds
+    it, as :func:`fitter.pipeline.fit_capture` does); the unobserved bins from the
+    completed tables, scaled to the observed ones.
 
     Parameters
     ----------

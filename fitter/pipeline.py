@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,13 +79,16 @@ ONE_VIEW = ("one camera: every light gives a texel one half vector, so its sampl
             "shadowing come from the shape prior, not from the data")
 
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "residual", "eta_misfit", "parametric",
-           "joint", "eta_determined", "history")
+           "joint", "eta_determined", "albedo_held", "history")
+# the checkpoints' layout: a work folder of another one is stale, not resumed
+_WORK_FORMAT = 2
 
 
 def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
     h = hashlib.sha256(json.dumps(manifest.to_json(), sort_keys=True).encode())
     h.update(json.dumps(options, sort_keys=True).encode())
     h.update(str(capture.resolve()).encode())
+    h.update(f"checkpoints {_WORK_FORMAT}".encode())
     return h.hexdigest()[:16]
 
 
@@ -412,7 +414,13 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         kw["eta"], clusters = pool_estimates(first, options["eta_clusters"])
         kw["joint_texels"] = np.asarray(first["eta_determined"], bool)
         stats["pooled_eta"] = options["pooled_eta"] = clusters
-    if synthesis:
+    elif synthesis and kw["eta"] is None:
+        # docs/method.md §5: after synthesis steps 4-6 are redone, not step 7 (η): the
+        # refit holds each texel's η, and one round does (no η search, no η rounds)
+        kw["eta"] = np.asarray(first["eta"], np.float64)
+        kw["joint_texels"] = np.asarray(first["eta_determined"], bool)
+    if synthesis:           # a_d that the partial fit held stays held (one round would free it)
+        kw["held_albedo"] = np.where(np.asarray(first["albedo_held"], bool)[:, None], first["albedo"], np.nan)
         from .synthesis import synthesize
 
         result = synthesize(grid, first["tables"], first["observed"], progress=progress,

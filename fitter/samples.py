@@ -80,6 +80,11 @@ class TexelSamples:
                             self.rho[:, sel], self.valid[:, sel], self.exclusions, self.camera)
 
 
+def several_cameras(camera) -> bool:
+    """Whether samples with cameras ``camera`` (Q,) (None: one camera) span several."""
+    return camera is not None and len(np.unique(camera)) > 1
+
+
 def join_samples(parts: list[TexelSamples]) -> TexelSamples:
     """The samples of the same texels from several cameras as one set: the lights of each
     part one after the other, every sample with its own view direction (Q, N, 3)."""

@@ -33,6 +33,7 @@ from microfacet import ops
 
 from .joint_lobe import joint_fold_errors, joint_tables
 from .prior import signal_weight
+from .samples import several_cameras
 from .splat import splat_and_fill
 
 #: Folds of the cross-validation with one camera: the samples of every K-th light.
@@ -46,11 +47,6 @@ def sample_folds(q: int, camera=None, k: int = K_FOLDS) -> np.ndarray:
     if several_cameras(camera):
         return np.asarray(camera)
     return np.arange(q) % k
-
-
-def several_cameras(camera) -> bool:
-    """Whether samples with cameras ``camera`` (Q,) (None: one camera) span several."""
-    return camera is not None and len(np.unique(camera)) > 1
 
 
 def lobe_ratio(valid, e, prior_s):

@@ -13,7 +13,9 @@ import fitter.pipeline as pipeline
 import fitter.sample_cache as sample_cache
 from fit_material.main import main
 from capture_util import write_two_camera_capture
+from microfacet.analytic import make_ndf
 from microfacet.capture import Manifest
+from microfacet.grid import DEFAULT_GRID
 from microfacet.material import FIT_FLAGS, Material
 from microfacet.procedural import tabulate_material
 from microfacet.reference import test_manifest, write_reference_capture
@@ -241,6 +243,24 @@ def test_synthesis_hook_and_refit(capture, tmp_path, capsys, monkeypatch):
     assert mat.synthesized is not None and np.all(mat.synthesized == ~mat.observed)
     np.testing.assert_allclose(mat.confidence, 0.9)
     assert np.abs(mat.eta - 1.5).max() < 0.05
+
+
+def test_the_refit_holds_each_texels_eta(capture, tmp_path, monkeypatch):
+    """After synthesis the refit redoes the NDF, not η (docs/method.md §5, steps 4-6 and
+    not 7): with one camera each texel keeps its partial fit's η exactly, even where the
+    completion is far from the truth (a broad GGX: a free η search moves η there)."""
+    folder, truth = capture
+    broad = DEFAULT_GRID.tabulate(make_ndf("ggx", 0.6))
+
+    def synthesize(grid, tables, observed, **kw):
+        done = np.where(observed, tables, np.broadcast_to(broad, tables.shape))
+        return types.SimpleNamespace(tables=done, synthesized=~observed,
+                                     confidence=np.full(len(tables), 0.5), stats={})
+    monkeypatch.setitem(sys.modules, "fitter.synthesis", types.SimpleNamespace(synthesize=synthesize))
+    res = pipeline.fit_capture(folder, tmp_path / "mat", chunk=5)
+    assert res.material.provenance["stages"] == ["partial fit", "synthesis", "refit"]
+    np.testing.assert_array_equal(res.material.eta, res.partial.eta)
+    assert np.abs(res.material.eta - 1.5).max() < 0.05
 
 
 def test_bad_capture_is_a_clear_error(tmp_path, capsys):

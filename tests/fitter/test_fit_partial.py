@@ -310,6 +310,32 @@ def test_refit_with_completed_tables_keeps_the_fit(ggx_fit):
     assert np.median(np.abs(ratio - 1)) < 0.02
 
 
+def test_refit_keeps_the_a_d_the_partial_fit_held(tmp_path):
+    """The pipeline's refit holds each texel's η and, where the partial fit held a_d at
+    the GGX albedo (a broad lobe, ``albedo_held_``), that a_d (``held_albedo``): a refit
+    of one round would not hold it again, and left to the fixed point a broad lobe's a_d
+    drifts (k_s 9 % off, test_broad_lobe_keeps_its_eta). On a broad GGX (α = 0.7) the
+    refit keeps that a_d exactly and still recovers k_s and D."""
+    broad = _material("ggx", 0.7, 0.7, (3, 3), rotation=0.0)
+    s = extract_samples(_capture(tmp_path / "broad", broad, (3, 3)))
+    fit = PartialNDFFit(lobes="auto").fit(s)
+    assert fit.albedo_held_.all()
+    completed = broad.texel_ndfs(s.rows, s.cols).reshape(s.n_texels, *DEFAULT_GRID.shape)
+    held = np.where(fit.albedo_held_[:, None], fit.albedo_, np.nan)
+    r = refit(s, completed, lobes="auto", eta=fit.eta_, held_albedo=held)
+    np.testing.assert_array_equal(r.albedo_, fit.albedo_)
+    np.testing.assert_array_equal(r.eta_, fit.eta_)
+    assert r.albedo_held_.all()
+    e = _errors(r, s, broad)
+    assert e["ndf"].max() < 0.02 and e["ks"].max() < 0.03 and e["albedo"].max() < 0.02
+    free = refit(s, completed, lobes="auto", eta=fit.eta_)            # one round, nothing held
+    assert not free.albedo_held_.any() and np.abs(free.albedo_ - fit.albedo_).max() > 1e-4
+    other = np.full_like(held, 0.25)                  # held through η rounds too, not replaced
+    np.testing.assert_array_equal(PartialNDFFit(lobes="auto", held_albedo=other).fit(s).albedo_, other)
+    with pytest.raises(ValueError, match="held_albedo must be in"):
+        PartialNDFFit(held_albedo=np.full((s.n_texels, 3), 1.5)).fit(s)
+
+
 # -- building blocks -------------------------------------------------------------------------
 def test_push_pull_keeps_known_values_and_fills_holes():
     rng = np.random.default_rng(0)

@@ -178,7 +178,7 @@ def test_a_texel_that_takes_its_joint_fit_in_the_refit_takes_it_whole(tmp_path):
 
 def test_two_views_give_the_table_the_measured_eta(tmp_path, monkeypatch):
     """With two cameras and a free η, the table is fitted at the joint fit's η where the data
-    determine it (fitter.partial._measured_eta), not at the per-texel rule's. On a
+    determine it (fitter.joint_lobe.measured_eta), not at the per-texel rule's. On a
     Beckmann NDF (outside the shape prior's GGX family) the rule drifts to the largest η its
     flat misfit allows (about 2.1 here); the measured η is within 12 % of the truth, 1.6."""
     mat = tabulate_material("beckmann", 0.2, 0.35, rotation_deg=30.0, eta=1.6, ks=0.4, albedo=ALBEDO,
