@@ -7,7 +7,8 @@ from pathlib import Path
 import click
 
 from fitter.eta_pool import ETA_POOLING, pooled_eta_lines
-from fitter.pipeline import DEFAULT_ATOMS, DENSE_LIMIT, SchedulerUnreachable, WorkerDied, fit_capture
+from fitter.fit_output import DEFAULT_ATOMS, DENSE_LIMIT
+from fitter.pipeline import SchedulerUnreachable, WorkerDied, fit_capture
 from fitter.samples import summarize_exclusions
 
 from .options import grid_options, lobes_option

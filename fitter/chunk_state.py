@@ -73,10 +73,12 @@ class Round:
 
 def per_texel_options(fit, n: int) -> dict:
     """``fit``'s per-texel options as (n, ...) arrays (None where not given; the joint
-    texels only with a fixed η), for :class:`fitter.partial.PartialNDFFit` to cut per
-    chunk."""
+    texels only with a fixed η), checked, for :class:`fitter.partial.PartialNDFFit` to cut
+    per chunk."""
     def texels(v, dtype, shape=()):
         return None if v is None else np.broadcast_to(np.asarray(v, dtype), (n, *shape))
-    eta = texels(fit.eta, np.float64)
+    eta, held = texels(fit.eta, np.float64), texels(fit.held_albedo, np.float64, (3,))
+    if held is not None and not np.all(((held >= 0.0) & (held <= 1.0)).all(1) | np.isnan(held).all(1)):
+        raise ValueError("held_albedo must be in [0, 1] per texel, or NaN in all 3 channels where not held")
     return {"eta": eta, "joint_texels": None if eta is None else texels(fit.joint_texels, bool),
-            "held_albedo": texels(fit.held_albedo, np.float64, (3,))}
+            "held_albedo": held}

@@ -166,11 +166,6 @@ class PartialNDFFit:
             raise ValueError(f"diffuse must be 'prior' or 'percentile', got {self.diffuse!r}")
         if self.diffuse_start not in ("ggx", "percentile"):
             raise ValueError(f"diffuse_start must be 'ggx' or 'percentile', got {self.diffuse_start!r}")
-        if self.held_albedo is not None:
-            held = np.asarray(self.held_albedo, np.float64).reshape(-1, 3)
-            inside = ((held >= 0.0) & (held <= 1.0)).all(1)        # False wherever NaN
-            if not np.all(inside | np.isnan(held).all(1)):
-                raise ValueError("held_albedo must be in [0, 1] per texel, or NaN in all 3 channels where not held")
 
     # -- public -------------------------------------------------------------------------
     def fit(self, samples: TexelSamples, base_tables=None) -> PartialNDFFit:
@@ -265,15 +260,15 @@ class PartialNDFFit:
     def _first_start(self, s: TexelSamples, c: ChunkInputs, texel: dict) -> Start:
         """Round 0: η = ETA_START (or the fixed one), σ from ``init`` or the completed
         tables (else σ = 1), the first a_d (``held_albedo`` where given)."""
-        n, g, fixed_eta = c.ok.size, self.grid, texel["eta"]
+        n, g, fixed_eta, held = c.ok.size, self.grid, texel["eta"], texel["held_albedo"]
+        hold = np.zeros(n, bool) if held is None else ~np.isnan(held).any(-1)
         # At a held η the joint fit is not the free fit a texel's start comes from, so only
-        # its candidates take it (the others' start does not depend on their chunk-mates).
-        diffuse, ggx = initial_diffuse(s, c.rho, c.valid, np.full(n, self.lobes == 1), np.full((n, 3), np.nan),
-                                       percentile=self.diffuse_percentile,
+        # its candidates take it (the others' start does not depend on their chunk-mates);
+        # a held a_d needs no GGX start.
+        diffuse, ggx = initial_diffuse(s, c.rho, c.valid, np.full(n, self.lobes == 1) & ~hold,
+                                       np.full((n, 3), np.nan), percentile=self.diffuse_percentile,
                                        use_ggx=self.diffuse_start == "ggx", fitted=c.joint,
                                        fitted_texels=None if fixed_eta is None else c.joint_candidates)
-        held = texel["held_albedo"]
-        hold = np.zeros(n, bool) if held is None else ~np.isnan(held).any(-1)
         if hold.any():
             diffuse = np.where(hold[:, None], np.nan_to_num(held) / np.pi, diffuse)
         tables = c.base if self.init is None else np.broadcast_to(
@@ -332,7 +327,7 @@ class PartialNDFFit:
             tables, ks_y, prior_s = self._tabulate(c, e, lobe)
             tables = np.where(c.ok[:, None], tables, self._default[None])
             if previous is not None:
-                changes.append(_relative_change(tables, previous))
+                changes.append(float(lobe_kernels.relative_change(tables, previous)))
             previous = tables
             chroma = specular_chroma(spec, y, c.valid)
             ks = ks_y[:, None] * chroma
@@ -430,12 +425,6 @@ def _specular(c: ChunkInputs, diffuse, sig_i, sig_o):
     (docs/method.md §5.3-5.4)."""
     spec, y = specular_part(c.rho, c.valid, diffuse)
     return spec, y, 4.0 * y * sig_i * sig_o
-
-
-def _relative_change(tables, previous) -> float:
-    """The stopping test's measure: mean over texels of ‖D − D_previous‖ / ‖D_previous‖."""
-    return float(lobe_kernels.relative_change(np.ascontiguousarray(tables, np.float64),
-                                              np.ascontiguousarray(previous, np.float64)))
 
 
 def refit(samples: TexelSamples, completed_tables, grid: NDFGrid = DEFAULT_GRID,

@@ -5,7 +5,8 @@ folder (:mod:`fitter.sample_cache`); per chunk of texels, its BRDF samples from 
 and the partial fit
 (:class:`fitter.partial.PartialNDFFit`); then, unless ``--no-synthesis`` is given,
 synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.partial.refit`
-redoes σ, the observed bins, k_s and η with the completed tables (docs/method.md §5.5).
+redoes σ, the observed bins, k_s and a_d with the completed tables, holding η
+(docs/method.md §5.5).
 :func:`fit_capture` runs it; ``fit-material fit`` is its command line.
 
 η is one per material (``--eta-pooling``, docs/fitting.md "One η per material"): by
@@ -30,8 +31,8 @@ Large samples: each stage's per-texel tables and masks are gathered from the
 checkpoints into .npy memory maps in the work folder, and synthesis keeps its outputs
 there (resuming from them). ``--dictionary K`` writes K canonical NDFs with a per-texel
 index and rotation instead of one table per texel (7.9 GB of tables at 800² texels); above
-:data:`DENSE_LIMIT` texels that is the default (:func:`output_atoms`), ``--dense`` keeps
-one table per texel.
+:data:`~fitter.fit_output.DENSE_LIMIT` texels that is the default (:mod:`fitter.fit_output`),
+``--dense`` keeps one table per texel.
 """
 from __future__ import annotations
 
@@ -46,13 +47,14 @@ import numpy as np
 from microfacet.capture import Manifest
 from microfacet.files import write_atomic, write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
-from microfacet.material import FIT_FLAGS, Material, observed_fraction
+from microfacet.material import Material
 from microfacet.streaming import read_rows, release
 
 from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 (fit_material's errors)
 from .eta_pool import ETA_POOLING, pool_estimates, pool_over_materials
+from .fit_output import dense_material, dictionary_material, output_atoms, texel_maps
 from .partial import PartialNDFFit, refit
-from .quality import bounded_parameters, flag_counts
+from .quality import flag_counts
 from .sample_cache import cached_samples, write_sample_cache
 from .samples import summarize_exclusions
 
@@ -62,15 +64,6 @@ SAMPLES = "samples"
 #: The documented fallback in unobserved bins (docs/fitting.md, "The shape prior").
 FALLBACK = ("unobserved bins hold the per-texel fitted sum of sheared anisotropic GGX "
             "lobes (fitter.partial, docs/method.md §5 prior), normalised with the observed bins")
-
-#: Above this many texels ``fit`` writes the dictionary output unless told otherwise
-#: (docs/material-folder.md): a dense material holds one 12 KB table per texel and, while
-#: it is saved, its two masks as float32 images of the same size, about 3 GB at 256²
-#: texels and 12 GB at 512², against 12 MB for 1024 canonical NDFs at any size.
-DENSE_LIMIT = 256 * 256
-#: Canonical NDFs of the default dictionary output (1 % relative error on the brushed
-#: metal of docs/benchmarks.md, "The dictionary").
-DEFAULT_ATOMS = 1024
 
 #: What a capture with one camera cannot determine (docs/method.md §4), said in the
 #: provenance and the round trip's report.
@@ -226,70 +219,6 @@ class FitResult:
     stats: dict
 
 
-def _texel_maps(res, w, h, confidence=None, pooled=False) -> dict:
-    """k_s, η, albedo (of a stage's result), held to physics with their flags
-    (:func:`fitter.quality.bounded_parameters`), the fit's residual and synthesis
-    ``confidence`` as the material's (H, W) maps. With η ``pooled`` per material, the
-    texels whose own joint fit did not determine η are flagged ``eta_pooled``."""
-    ks, albedo, eta, flags = bounded_parameters(res["ks"], res["albedo"], res["eta"], res["ok"], res["residual"])
-    flags |= np.where(np.asarray(res["parametric"], bool), FIT_FLAGS["parametric"], 0)
-    flags |= np.where(np.asarray(res["joint"], bool), FIT_FLAGS["joint_lobe"], 0)
-    if pooled:
-        flags |= np.where(np.asarray(res["eta_determined"], bool), 0, FIT_FLAGS["eta_pooled"])
-    residual = np.nan_to_num(np.asarray(res["residual"], np.float64), nan=0.0, posinf=0.0)
-    return dict(ks=ks.reshape(h, w, 3), eta=eta.reshape(h, w), albedo=albedo.reshape(h, w, 3),
-                fit_residual=residual.reshape(h, w), fit_flags=flags.reshape(h, w),
-                confidence=None if confidence is None else np.asarray(confidence, np.float32).reshape(h, w))
-
-
-def _material(grid, res, maps, w, h, synthesized=None, provenance=None) -> Material:
-    """One table per texel (index = texel number, rotation 0), with its masks and the
-    per-texel ``maps`` of :func:`_texel_maps`."""
-    return Material(
-        grid=grid, ndf=res["tables"], ndf_index=np.arange(w * h).reshape(h, w), rotation=0.0,
-        **maps, observed=np.asarray(res["observed"], bool),
-        synthesized=synthesized, provenance=provenance or {})
-
-
-def _dictionary_material(grid, res, maps, w, h, atoms, provenance=None, progress=True) -> Material:
-    """``atoms`` canonical NDFs with a per-texel index and rotation (docs/method.md §6's
-    compact output; :func:`fitter.dictionary.to_dictionary`). The per-bin masks do not
-    survive the compression; each texel's coverage (fraction of bins observed) does,
-    and the dictionary's relative error against the tables goes to the provenance."""
-    from .dictionary import dictionary_error, to_dictionary
-
-    canonical, index, rotation = to_dictionary(grid, res["tables"], n_atoms=atoms, progress=progress)
-    err = dictionary_error(grid, res["tables"], canonical, index, rotation)
-    return Material(
-        grid=grid, ndf=canonical, ndf_index=index.reshape(h, w), rotation=rotation.reshape(h, w),
-        **maps, coverage=observed_fraction(res["observed"]).reshape(h, w),
-        provenance={**(provenance or {}), "dictionary": {"atoms": len(canonical), "relative_error": err}})
-
-
-def output_atoms(texels: int, dictionary: int | None = None) -> int:
-    """Canonical NDFs that :func:`fit_capture` writes for ``texels`` texels (0: dense, one
-    table per texel).
-
-    Parameters
-    ----------
-    texels : int
-        Texels of the sample.
-    dictionary : int, optional
-        The caller's choice: K > 0 canonical NDFs, or 0 for the dense output. None: the
-        dense output up to :data:`DENSE_LIMIT` texels, :data:`DEFAULT_ATOMS` canonical
-        NDFs above.
-
-    Returns
-    -------
-    int
-    """
-    if dictionary is not None:
-        if dictionary < 0:
-            raise ValueError(f"dictionary must be ≥ 0 (0: dense output), got {dictionary}")
-        return int(dictionary)
-    return DEFAULT_ATOMS if texels > DENSE_LIMIT else 0
-
-
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
                 eta_pooling: str = "median", eta_clusters: int = 1, lobe_fallback: bool = True,
@@ -352,9 +281,9 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         workers see. Not with ``jobs`` > 1.
     dictionary : int, optional
         Write that many canonical NDFs with a per-texel index and rotation instead of one
-        table per texel (:func:`_dictionary_material`); 0: one table per texel whatever the
-        size. Default (None): :func:`output_atoms`, the dictionary of
-        :data:`DEFAULT_ATOMS` above :data:`DENSE_LIMIT` texels.
+        table per texel (:func:`fitter.fit_output.dictionary_material`); 0: one table per
+        texel whatever the size. Default (None): :func:`~fitter.fit_output.output_atoms`,
+        the dictionary of ``DEFAULT_ATOMS`` above ``DENSE_LIMIT`` texels.
     progress : bool
         Show progress bars.
 
@@ -406,19 +335,17 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         stats["pooled_eta"] = options["pooled_eta"] = clusters
     first = run("fit")
     stats["iterations"] = len(first["history"])
-    partial = _material(grid, first, _texel_maps(first, w, h), w, h,
+    partial = dense_material(grid, first, texel_maps(first, w, h), w, h,
                         provenance={"stage": "partial", "capture": str(capture)})
     res, synthesized, confidence, stages = first, None, None, ["partial fit"]
     pooled = options["eta_pooling"] == "median" and manifest.n_cameras > 1
     if pooled:              # the refit (or, without synthesis, a second pass) holds it
         kw["eta"], clusters = pool_estimates(first, options["eta_clusters"])
-        kw["joint_texels"] = np.asarray(first["eta_determined"], bool)
         stats["pooled_eta"] = options["pooled_eta"] = clusters
-    elif synthesis and kw["eta"] is None:
-        # docs/method.md §5: after synthesis steps 4-6 are redone, not step 7 (η): the
-        # refit holds each texel's η, and one round does (no η search, no η rounds)
-        kw["eta"] = np.asarray(first["eta"], np.float64)
-        kw["joint_texels"] = np.asarray(first["eta_determined"], bool)
+    elif kw["eta"] is None:  # docs/method.md §5: after synthesis steps 4-6, not 7 (η):
+        kw["eta"] = np.asarray(first["eta"], np.float64)   # one round, no η search
+    # at the held η the joint fit stays a candidate where the texel's own determined η
+    kw["joint_texels"] = np.asarray(first["eta_determined"], bool)
     if synthesis:           # a_d that the partial fit held stays held (one round would free it)
         kw["held_albedo"] = np.where(np.asarray(first["albedo_held"], bool)[:, None], first["albedo"], np.nan)
         from .synthesis import synthesize
@@ -433,7 +360,7 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
     elif pooled:
         res = run("pooled")
         stages += ["fit at the pooled η"]
-    maps = _texel_maps(res, w, h, confidence, pooled)
+    maps = texel_maps(res, w, h, confidence, pooled)
     provenance = {
         "source": "fit-material fit", "capture": str(capture), "stages": stages,
         "options": options, "fallback": None if synthesis else FALLBACK,
@@ -446,9 +373,9 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         "exclusions": summarize_exclusions(exclusions)}
     atoms = output_atoms(n, dictionary)
     if atoms:
-        mat = _dictionary_material(grid, res, maps, w, h, atoms, provenance, progress)
+        mat = dictionary_material(grid, res, maps, w, h, atoms, provenance, progress)
     else:
-        mat = _material(grid, res, maps, w, h, synthesized, provenance)
+        mat = dense_material(grid, res, maps, w, h, synthesized, provenance)
     mat.save(out)
     if not keep_work:      # the returned arrays may map files in it; POSIX keeps them readable
         shutil.rmtree(work, ignore_errors=True)

@@ -9,6 +9,7 @@ import types
 import numpy as np
 import pytest
 
+import fitter.fit_output as fit_output
 import fitter.pipeline as pipeline
 import fitter.sample_cache as sample_cache
 from fit_material.main import main
@@ -199,15 +200,15 @@ def test_fit_writes_a_dictionary_of_canonical_ndfs(capture, tmp_path, capsys):
 
 
 def test_the_dictionary_is_the_default_above_the_dense_limit(capture, tmp_path, capsys, monkeypatch):
-    """Above pipeline.DENSE_LIMIT texels fit writes DEFAULT_ATOMS canonical NDFs unless
+    """Above fit_output.DENSE_LIMIT texels fit writes DEFAULT_ATOMS canonical NDFs unless
     told --dense (one table per texel) or --dictionary K; at or below it, the dense output.
     The limits are lowered here so that the 4 × 3 capture is "large"."""
-    assert pipeline.output_atoms(pipeline.DENSE_LIMIT) == 0
-    assert pipeline.output_atoms(pipeline.DENSE_LIMIT + 1) == pipeline.DEFAULT_ATOMS
-    assert pipeline.output_atoms(10**6, 0) == 0 and pipeline.output_atoms(4, 7) == 7
+    assert fit_output.output_atoms(fit_output.DENSE_LIMIT) == 0
+    assert fit_output.output_atoms(fit_output.DENSE_LIMIT + 1) == fit_output.DEFAULT_ATOMS
+    assert fit_output.output_atoms(10**6, 0) == 0 and fit_output.output_atoms(4, 7) == 7
     folder, _ = capture
-    monkeypatch.setattr(pipeline, "DENSE_LIMIT", 11)
-    monkeypatch.setattr(pipeline, "DEFAULT_ATOMS", 2)
+    monkeypatch.setattr(fit_output, "DENSE_LIMIT", 11)
+    monkeypatch.setattr(fit_output, "DEFAULT_ATOMS", 2)
     args = ["fit", str(folder), "--no-synthesis", "-o"]
     code, stdout, _ = _run(args + [str(tmp_path / "auto")], capsys)
     assert code == 0 and "dictionary: 2 canonical NDFs" in stdout
@@ -218,7 +219,7 @@ def test_the_dictionary_is_the_default_above_the_dense_limit(capture, tmp_path, 
     assert dense.n_ndfs == 12 and dense.observed is not None
     code, _, err = _run(args + [str(tmp_path / "both"), "--dense", "--dictionary", "3"], capsys)
     assert code == 2 and "--dense" in err and not (tmp_path / "both").exists()
-    monkeypatch.setattr(pipeline, "DENSE_LIMIT", 12)
+    monkeypatch.setattr(fit_output, "DENSE_LIMIT", 12)
     assert _run(args + [str(tmp_path / "small")], capsys)[0] == 0
     assert Material.load(tmp_path / "small").n_ndfs == 12
 
