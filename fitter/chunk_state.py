@@ -24,9 +24,8 @@ class ChunkInputs:
     valid: np.ndarray       # (Q, N)
     cos_d: np.ndarray       # (Q, N)
     cos_i: np.ndarray       # (Q, N) n·i, the radiance weight of a sample
-    feats_t: np.ndarray     # (N, Q, 6)
-    feats_q: np.ndarray     # (Q, N, 6)
-    cos4: np.ndarray        # (Q, N)
+    feats_t: np.ndarray     # (N, Q, 6) the prior's slope features, texel-major (fitter.prior)
+    cos4_t: np.ndarray      # (N, Q) cos⁴θ_h, texel-major
     splat: Splat            # bilinear, into the NDF grid
     sigma: SigmaLookup
     region: np.ndarray      # (N, size) bool

@@ -1,10 +1,15 @@
 """Compiled kernels of the shape prior (:mod:`fitter.prior`) and of the partial fit's
 table (:mod:`fitter.partial`): the lobes evaluated at the samples and at the bins, the
-normal equations of one lobe and the stopping test's change
+normal equations of one lobe, the lobes' misfits and the stopping test's change
 (numba, compiled once and cached on disk).
 
-Each is one pass over its (Q, N) or (N, bins) arrays instead of numpy's pass per
-operation; the arithmetic is that of the numpy forms they replace.
+Each is one pass over its arrays instead of numpy's pass per operation; the arithmetic,
+and the order of every sum, is that of the numpy forms they replace, so the results are
+the same to the bit. The per-sample kernels take *texel-major* (N, Q) arrays: a texel's
+samples lie side by side. Walking one texel's samples down a (Q, N) array instead jumps
+N × 8 bytes per sample, and at a power-of-two N (the default chunks) every such jump
+lands in the same cache set: the normal equations ran 5-10 times slower that way.
+:func:`fitter.splat_kernels.transposed` turns one layout into the other.
 """
 from __future__ import annotations
 
@@ -12,7 +17,6 @@ import math
 
 import numba
 import numpy as np
-
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _lobes_at(f, beta, t):
@@ -26,13 +30,13 @@ def _lobes_at(f, beta, t):
 
 
 @numba.njit(cache=True, nogil=True)
-def lobes_at_samples(beta, feats, cos4):
-    """E (Q, N) of the lobes β (N, K, 6) at per-texel features (Q, N, 6), cos⁴θ (Q, N)."""
-    q, n = cos4.shape
-    out = np.empty((q, n))
-    for j in range(q):
-        for t in range(n):
-            out[j, t] = _lobes_at(feats[j, t], beta, t) / cos4[j, t]
+def lobes_at_samples(beta, feats_t, cos4_t):
+    """E (N, Q) of the lobes β (N, K, 6) at per-texel features (N, Q, 6), cos⁴θ (N, Q)."""
+    n, q = cos4_t.shape
+    out = np.empty((n, q))
+    for t in range(n):
+        for j in range(q):
+            out[t, j] = _lobes_at(feats_t[t, j], beta, t) / cos4_t[t, j]
     return out
 
 
@@ -63,26 +67,27 @@ def lobes_times_ratio(beta, feats, cos4, ratio, region):
 
 
 @numba.njit(cache=True, nogil=True)
-def lobe_normal_equations(e, weight, feats_t, cos4, power):
+def lobe_normal_equations(e_t, weight_t, feats_t, cos4_t, power):
     """The weighted least squares of one lobe (:func:`fitter.prior.fit_lobe`), per texel:
-    y = (E cos⁴)^(−½) and W = weight · E cos⁴ · (E / E_max)^power over E > 0, features
-    ``feats_t`` (N, Q, 6). Returns Xᵀ W X (N, 6, 6), Xᵀ W y (N, 6), Σ W (N,) and the
+    y = (E cos⁴)^(−½) and W = weight · E cos⁴ · (E / E_max)^power over E > 0; all (N, Q),
+    features (N, Q, 6). Returns Xᵀ W X (N, 6, 6), Xᵀ W y (N, 6), Σ W (N,) and the
     smallest y of positive weight (N,; inf where none)."""
-    q, n = e.shape
+    n, q = e_t.shape
     m, b = np.zeros((n, 6, 6)), np.zeros((n, 6))
     wsum, y_min = np.zeros(n), np.full(n, np.inf)
     for t in range(n):
+        e = e_t[t]
         emax = 0.0
         for j in range(q):
-            if e[j, t] > 0.0:
-                emax = max(emax, e[j, t])
+            if e[j] > 0.0:
+                emax = max(emax, e[j])
         for j in range(q):
-            ej = e[j, t]
+            ej = e[j]
             if not ej > 0.0:
                 continue
-            ec = ej * cos4[j, t]
+            ec = ej * cos4_t[t, j]
             rel = ej / max(emax, 1e-300)
-            w = weight[j, t] * ec * (rel if power == 1.0 else rel ** power)
+            w = weight_t[t, j] * ec * (rel if power == 1.0 else rel ** power)
             if w == 0.0:
                 continue
             y = 1.0 / math.sqrt(ec)
@@ -99,6 +104,45 @@ def lobe_normal_equations(e, weight, feats_t, cos4, power):
             for c in range(r):
                 m[t, r, c] = m[t, c, r]
     return m, b, wsum, y_min
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _weight_residual(e, e_fit, weight, emax, power):
+    """W = weight (E/E_max)^power and r = Ê/E − 1 of one sample, (0, 0) where E ≤ 0."""
+    if not e > 0.0:
+        return 0.0, 0.0
+    rel = e / max(emax, 1e-300)
+    return weight * (rel if power == 1.0 else rel ** power), e_fit / e - 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def lobe_misfits(e_t, fit_t, weight_t, power):
+    """Per texel (N, Q arrays): the misfit Σ W r² / Σ W and its noise part
+    ½ Σ W' (r_j − r_{j−1})² / Σ W', W' = √(W_j W_{j−1}), over consecutive samples
+    (:func:`fitter.prior.lobe_misfit`, :func:`fitter.prior.noise_misfit`)."""
+    n, q = e_t.shape
+    misfit, noise = np.empty(n), np.empty(n)
+    for t in range(n):
+        e = e_t[t]
+        emax = 0.0
+        for j in range(q):
+            if e[j] > 0.0:
+                emax = max(emax, e[j])
+        s_wrr = s_w = s_pdd = s_p = 0.0
+        w_prev = r_prev = 0.0
+        for j in range(q):
+            w, r = _weight_residual(e[j], fit_t[t, j], weight_t[t, j], emax, power)
+            s_wrr += w * r * r
+            s_w += w
+            if j > 0:
+                wp = math.sqrt(w * w_prev)
+                d = r - r_prev
+                s_pdd += wp * (d * d)
+                s_p += wp
+            w_prev, r_prev = w, r
+        misfit[t] = s_wrr / max(s_w, 1e-300)
+        noise[t] = 0.5 * s_pdd / max(s_p, 1e-300)
+    return misfit, noise
 
 
 @numba.njit(cache=True, nogil=True)

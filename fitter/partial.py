@@ -49,6 +49,7 @@ from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
 from .splat import FILL_RASTER, Splat, disk_stencil, observed_region, splat_and_fill
+from .splat_kernels import transposed
 from .joint_lobe import chunk_joint_fit, measured_eta
 from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
 
@@ -241,13 +242,13 @@ class PartialNDFFit:
         h = unit(wi + wo)                                         # docs/method.md §1
         cos_d = np.sum(wi * h, axis=-1)
         valid = s.valid & (wi[..., 2] > 0) & (h[..., 2] > 0)
-        feats, cos4 = slope_features(h)
+        feats, cos4 = slope_features(np.ascontiguousarray(h.transpose(1, 0, 2)))   # texel-major
         idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
         splat = Splat((idx, w), g.size)
         joint, candidates = chunk_joint_fit(s, valid, fixed_eta, joint_texels)
         return ChunkInputs(
             rho=s.rho.astype(np.float64), valid=valid, cos_d=cos_d, cos_i=np.maximum(wi[..., 2], 0.0),
-            feats_t=np.ascontiguousarray(feats.transpose(1, 0, 2)), feats_q=feats, cos4=cos4,
+            feats_t=feats, cos4_t=cos4,
             splat=splat, sigma=SigmaLookup(g, wi, wo),
             region=observed_region(g, h, valid, self.raster, self.close),
             sampled=splat.weights(valid.astype(np.float64)) > 0,
@@ -390,7 +391,7 @@ class PartialNDFFit:
         (:func:`fitter.prior.lobe_misfit`); in :func:`refit` too."""
         sweeps = self.sweeps if warm is None or search else self.warm_sweeps
         t = texels
-        return fit_prior(e, signal_weight(c.valid[:, t], e), c.feats_t[t], c.feats_q[:, t], c.cos4[:, t],
+        return fit_prior(e, signal_weight(c.valid[:, t], e), c.feats_t[t], c.cos4_t[t],
                          self.lobes, sweeps, warm, counts)
 
     @staticmethod
@@ -408,7 +409,7 @@ class PartialNDFFit:
         """Table of k_s D: prior × push-pulled ratio (1 without ``with_ratio``) in the observed
         region, the prior (:func:`refit`: the completed table) outside; k_s, D (§5.6)."""
         g = self.grid
-        prior_s = lobe.evaluate(c.feats_q, c.cos4)
+        prior_s = transposed(lobe.evaluate(c.feats_t, c.cos4_t))
         if with_ratio:
             filled = splat_and_fill(g, c.splat, c.splat_disk, *lobe_ratio(c.valid, e, prior_s))
             tables = lobe.times_ratio(*bin_features(g), filled, c.region)

@@ -24,6 +24,7 @@ from functools import lru_cache
 import numpy as np
 
 from . import lobe_kernels as kernels
+from .splat_kernels import transposed
 
 #: Samples with E below this fraction of the texel's peak carry no weight in the lobe fit.
 SIGNAL_FLOOR = 1e-3
@@ -83,12 +84,10 @@ class LobeFit:
             return None if a is None else a[sel]
         return LobeFit(self.beta[sel], take(self.residual), take(self.counts), take(self.pair))
 
-    def evaluate(self, feats, cos4):
-        """E at per-texel directions: features (..., N, 6), cos⁴θ (..., N) → (..., N)."""
-        if feats.ndim == 3 and np.ndim(cos4) == 2:        # at the samples (Q, N): compiled
-            return kernels.lobes_at_samples(*self._common(feats, cos4))
-        y = np.matmul(feats[..., None, :], self.beta.transpose(0, 2, 1))[..., 0, :]
-        return np.sum(1.0 / np.maximum(y, 1e-9) ** 2, -1) / cos4
+    def evaluate(self, feats_t, cos4_t):
+        """E (N, Q) at per-texel directions: features (N, Q, 6), cos⁴θ (N, Q), texel-major
+        (:func:`fitter.lobe_kernels.lobes_at_samples`)."""
+        return kernels.lobes_at_samples(*self._common(feats_t, cos4_t))
 
     def evaluate_shared(self, feats, cos4):
         """E of every texel at common directions: features (M, 6), cos⁴θ (M,) → (N, M)."""
@@ -149,7 +148,7 @@ def lobe_width(beta) -> np.ndarray:
 def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
              alpha_max: float | None = None) -> np.ndarray:
     """One lobe: weighted linear least squares of (E cos⁴)^(−½) on the slope features,
-    per texel; ``e``, ``weight``, ``cos4`` (Q, N), ``feats_t`` (N, Q, 6) → β (N, 6).
+    per texel; ``e``, ``weight``, ``cos4`` (N, Q), ``feats_t`` (N, Q, 6) → β (N, 6).
 
     The weight is made relative (× E cos⁴ = 1/y²) times (E/E_max)^power, so the fit
     minimises relative errors of E, the bright part counting most. Samples with E ≤ 0
@@ -165,50 +164,48 @@ def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
 
 
 # -- misfits -------------------------------------------------------------------------------
-def _relative_residuals(e, e_fit, weight):
-    """W = weight (E/E_max)^LOBE_WEIGHT_POWER and r = Ê/E − 1 over E > 0 (0 elsewhere)."""
-    pos = e > 0
-    emax = np.max(np.where(pos, e, 0.0), axis=0, keepdims=True)
-    w = np.where(pos, weight * (np.maximum(e, 0) / np.maximum(emax, 1e-300)) ** LOBE_WEIGHT_POWER, 0.0)
-    r = np.where(pos, e_fit / np.where(pos, e, 1.0) - 1.0, 0.0)
-    return w, r
+def _misfits(e, e_fit, weight):
+    """Both misfits of :func:`fitter.lobe_kernels.lobe_misfits` for texel-major (N, Q)
+    arrays, with W = weight (E/E_max)^LOBE_WEIGHT_POWER and r = Ê/E − 1 over E > 0."""
+    return kernels.lobe_misfits(*(np.ascontiguousarray(a, np.float64) for a in (e, e_fit, weight)),
+                                float(LOBE_WEIGHT_POWER))
 
 
 def lobe_misfit(e, e_fit, weight):
-    """Σ W (Ê/E − 1)² / Σ W with W = weight (E/E_max)^LOBE_WEIGHT_POWER over E > 0."""
-    w, r = _relative_residuals(e, e_fit, weight)
-    return np.sum(w * r * r, 0) / np.maximum(np.sum(w, 0), 1e-300)
+    """Σ W (Ê/E − 1)² / Σ W per texel, W = weight (E/E_max)^LOBE_WEIGHT_POWER over E > 0;
+    (N, Q) arrays."""
+    return _misfits(e, e_fit, weight)[0]
 
 
 def noise_misfit(e, e_fit, weight):
     """The part of :func:`lobe_misfit` that sample noise explains, per texel: half the
     weighted mean square difference of the relative residuals of consecutive samples.
     Consecutive samples are neighbouring LEDs of one gantry step, close in h, so a smooth
-    misfit of the prior cancels in their difference and noise does not."""
-    w, r = _relative_residuals(e, e_fit, weight)
-    wp = np.sqrt(w[1:] * w[:-1])
-    return 0.5 * np.sum(wp * (r[1:] - r[:-1]) ** 2, 0) / np.maximum(np.sum(wp, 0), 1e-300)
+    misfit of the prior cancels in their difference and noise does not. (Q, N) arrays,
+    as the fit holds its samples."""
+    return _misfits(*(transposed(np.asarray(a, np.float64)) for a in (e, e_fit, weight)))[1]
 
 
 # -- sums of lobes -------------------------------------------------------------------------
-def _local_weight(e, feats_q, weight, radius):
+def _local_weight(e, feats_t, weight, radius):
     """``weight`` times a Gaussian window (in slope space) around each texel's brightest
-    sample of ``e``: it isolates one lobe for the initial fit."""
-    k = np.argmax(np.where(weight > 0, e, -np.inf), axis=0)
-    centre = feats_q[k, np.arange(e.shape[1]), 1:3]                   # (N, 2)
-    d2 = np.sum((feats_q[..., 1:3] - centre[None]) ** 2, -1)
+    sample of ``e``: it isolates one lobe for the initial fit. (N, Q) arrays."""
+    k = np.argmax(np.where(weight > 0, e, -np.inf), axis=1)
+    centre = feats_t[np.arange(e.shape[0]), k, 1:3]                   # (N, 2)
+    d2 = np.sum((feats_t[..., 1:3] - centre[:, None]) ** 2, -1)
     return weight * np.exp(-0.5 * d2 / radius ** 2)
 
 
-def fit_lobes(e, weight, feats_t, feats_q, cos4, lobes: int = 1, sweeps: int = 6,
+def fit_lobes(e, weight, feats_t, cos4, lobes: int = 1, sweeps: int = 6,
               radius: float = 0.15, init=None) -> LobeFit:
-    """A sum of ``lobes`` lobes. Lobe k starts as a fit inside a window of ``radius``
+    """A sum of ``lobes`` lobes for estimates ``e`` with ``weight`` and ``cos4`` (N, Q),
+    features (N, Q, 6). Lobe k starts as a fit inside a window of ``radius``
     (slopes) around the brightest sample of what lobes < k leave; then ``sweeps``
     EM-like rounds refit each lobe to its share E · E_k / Σ_j E_j of the data (shares
     stay positive, unlike plain residuals). ``init`` (N, lobes, 6) warm-starts the
     rounds instead."""
     def one(beta):
-        return LobeFit(beta[:, None], None).evaluate(feats_q, cos4)
+        return LobeFit(beta[:, None], None).evaluate(feats_t, cos4)
 
     if lobes == 1:
         beta = fit_lobe(e, weight, feats_t, cos4, alpha_max=ALPHA_MAX_SINGLE)
@@ -220,7 +217,7 @@ def fit_lobes(e, weight, feats_t, feats_q, cos4, lobes: int = 1, sweeps: int = 6
     for _ in range(lobes if init is None else 0):
         rest = e - sum(parts) if parts else e
         # The window only constrains the lobe near its peak: cap its width at 2 radii.
-        betas.append(fit_lobe(rest, _local_weight(rest, feats_q, weight, radius), feats_t, cos4,
+        betas.append(fit_lobe(rest, _local_weight(rest, feats_t, weight, radius), feats_t, cos4,
                               alpha_max=2.0 * radius))
         parts.append(one(betas[-1]))
     for _ in range(sweeps):
@@ -232,21 +229,18 @@ def fit_lobes(e, weight, feats_t, feats_q, cos4, lobes: int = 1, sweeps: int = 6
     return LobeFit(np.stack(betas, 1), lobe_misfit(e, sum(parts), weight))
 
 
-def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int = 6,
+def fit_lobes_auto(e, weight, feats_t, cos4, counts=None, sweeps: int = 6,
                    init=None) -> LobeFit:
     """One or two lobes per texel. With ``counts`` None both priors are fitted and a
     texel gets two where their misfit is below LOBE_GAIN × the single lobe's (a second
     lobe always fits a little better; it must earn its parameters). With ``counts`` (N,)
     given, each texel's prior is refitted with that many lobes. ``init`` (N, 2, 6)
-    warm-starts the two-lobe fits. Single-lobe texels carry NO_LOBE as their second."""
-    n = e.shape[1]
+    warm-starts the two-lobe fits. Single-lobe texels carry NO_LOBE as their second.
+    (N, Q) arrays, as :func:`fit_lobes`."""
+    n = e.shape[0]
 
     def part(sel, k):
-        # a mask on the texel axis gives strided copies: made contiguous once here, not
-        # again by every lobe evaluation of the sweeps (LobeFit._common)
-        def cols(a):
-            return np.ascontiguousarray(a[:, sel])
-        sub = fit_lobes(cols(e), cols(weight), feats_t[sel], cols(feats_q), cols(cos4), k,
+        sub = fit_lobes(e[sel], weight[sel], feats_t[sel], cos4[sel], k,
                         sweeps=sweeps, init=None if init is None or k == 1 else init[sel])
         return sub.beta, sub.residual
 
@@ -260,7 +254,7 @@ def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int =
         fits = {1: (np.zeros((n, 1, 6)), np.zeros(n)), 2: (np.zeros((n, 2, 6)), np.zeros(n))}
         for k, sel in ((1, ~two), (2, two)):
             if sel.any():
-                # all texels alike: the whole chunk, so no copies of its (Q, N, 6)
+                # all texels alike: the whole chunk, so no copies of its (N, Q, 6)
                 # features in each of the round's many prior fits
                 sel = slice(None) if sel.all() else sel
                 fits[k][0][sel], fits[k][1][sel] = part(sel, k)
@@ -271,13 +265,15 @@ def fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts=None, sweeps: int =
     return LobeFit(beta, np.where(two, r2, r1), counts=np.where(two, 2, 1), pair=pair)
 
 
-def fit_prior(e, weight, feats_t, feats_q, cos4, lobes, sweeps: int, warm: LobeFit | None = None,
+def fit_prior(e, weight, feats_t, cos4, lobes, sweeps: int, warm: LobeFit | None = None,
               counts=None) -> LobeFit:
     """The prior of ``lobes`` lobes (an int, or "auto": :func:`fit_lobes_auto`, with the
-    per-texel ``counts`` once chosen) for estimates ``e`` (Q, N), warm-started from the
-    fit ``warm`` (its two-lobe fit, for "auto")."""
+    per-texel ``counts`` once chosen) for estimates ``e`` and ``weight`` (Q, N, as the
+    fit holds its samples; fitted texel-major), features (N, Q, 6) and cos⁴θ (N, Q),
+    warm-started from the fit ``warm`` (its two-lobe fit, for "auto")."""
+    e, weight = (transposed(np.asarray(a, np.float64)) for a in (e, weight))
     if lobes == "auto":
         init = None if warm is None else (warm.pair if warm.pair is not None else warm.beta)
-        return fit_lobes_auto(e, weight, feats_t, feats_q, cos4, counts, sweeps, init)
-    return fit_lobes(e, weight, feats_t, feats_q, cos4, lobes, sweeps=sweeps,
+        return fit_lobes_auto(e, weight, feats_t, cos4, counts, sweeps, init)
+    return fit_lobes(e, weight, feats_t, cos4, lobes, sweeps=sweeps,
                      init=None if warm is None else warm.beta)

@@ -16,7 +16,7 @@ from microfacet import ops
 from microfacet.grid import NDFGrid
 from microfacet.tables import SIGMA_GRID
 
-from .splat_kernels import gather
+from .splat_kernels import gather, transposed
 
 
 @lru_cache(maxsize=4)
@@ -56,5 +56,5 @@ class SigmaLookup:
         """σ(i) (Q, N) and σ(o) ((1, N) for one view, (Q, N) per sample) for flat
         tables (N, size)."""
         cells = tables.astype(np.float32) @ self.S.T                  # (N, U)
-        s = gather(self.idx, self.w, cells)                           # the bilinear lookup
+        s = transposed(gather(self.idx, self.w, cells))               # the bilinear lookup
         return s[:self.q], s[self.q:]

@@ -60,12 +60,12 @@ class Splat:
     def gather(self, tables):
         """The adjoint of splatting: flat tables (N, size) interpolated bilinearly at the
         samples, (Q, N) (the lookup ``eval`` makes, on the stencil's own cells)."""
-        return kernels.gather(self.idx, self.w, np.ascontiguousarray(tables, np.float64))
+        return kernels.transposed(kernels.gather(self.idx, self.w, np.ascontiguousarray(tables, np.float64)))
 
 
 def _per_sample(a):
-    """Per-sample values as the kernels take them: (Q, N) float64, C order."""
-    return np.ascontiguousarray(a, np.float64)
+    """Per-sample values (Q, N) as the kernels take them: texel-major (N, Q) float64."""
+    return kernels.transposed(np.asarray(a, np.float64))
 
 
 # -- push-pull (Gortler et al. 1996) -------------------------------------------------------

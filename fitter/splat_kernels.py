@@ -7,21 +7,41 @@ raster and pyramid stay in the cache. The arithmetic is that of the numpy forms 
 push-pull in float32, the sums in float64); only the order of the sums differs.
 
 Layouts: a stencil is (N, Q, 4) cell indices (int32, local to the texel's grid) and
-weights (float32); per-sample values and weights are (Q, N) as the fit holds them.
+weights (float32); per-sample values and weights are texel-major, (N, Q): the fit holds
+them sample-major, (Q, N), but a kernel that walks one texel's samples down a (Q, N)
+array jumps N × 8 bytes per sample, and at the power-of-two N of the default chunks
+every jump lands in the same cache set (:func:`transposed` turns one into the other).
 """
 from __future__ import annotations
 
 import numba
 import numpy as np
 
+#: Tile edge of :func:`transposed`: both tiles' rows stay in the L1 cache.
+_TILE = 64
+
+
+@numba.njit(cache=True, nogil=True)
+def transposed(a):
+    """``a.T`` of a 2-D float64 array as a new C-contiguous array, tile by tile (numpy's
+    copy of a transposed view walks one side with a large stride)."""
+    r, c = a.shape
+    out = np.empty((c, r))
+    for i0 in range(0, r, _TILE):
+        for j0 in range(0, c, _TILE):
+            for i in range(i0, min(i0 + _TILE, r)):
+                for j in range(j0, min(j0 + _TILE, c)):
+                    out[j, i] = a[i, j]
+    return out
+
 @numba.njit(cache=True, nogil=True)
 def _accumulate(idx, w, values, weights, t, num, den):
     """Texel ``t``'s weighted splat into ``num`` (Σ w v) and ``den`` (Σ w)."""
     for q in range(idx.shape[1]):
-        wq = weights[q, t]
+        wq = weights[t, q]
         if wq == 0.0:
             continue
-        vq = values[q, t]
+        vq = values[t, q]
         for k in range(4):
             a = w[t, q, k] * wq
             c = idx[t, q, k]
@@ -51,7 +71,7 @@ def splat_weights(idx, w, weights, size):
     den = np.zeros((n, size))
     for t in range(n):
         for q in range(idx.shape[1]):
-            wq = weights[q, t]
+            wq = weights[t, q]
             for k in range(4):
                 den[t, idx[t, q, k]] += w[t, q, k] * wq
     return den
@@ -59,15 +79,15 @@ def splat_weights(idx, w, weights, size):
 
 @numba.njit(cache=True, nogil=True)
 def gather(idx, w, tables):
-    """Flat tables (N, size) interpolated at the samples with the stencil: (Q, N)."""
+    """Flat tables (N, size) interpolated at the samples with the stencil: (N, Q)."""
     n, q = idx.shape[0], idx.shape[1]
-    out = np.empty((q, n))
+    out = np.empty((n, q))
     for t in range(n):
         for j in range(q):
             s = 0.0
             for k in range(4):
                 s += tables[t, idx[t, j, k]] * w[t, j, k]
-            out[j, t] = s
+            out[t, j] = s
     return out
 
 
@@ -164,7 +184,7 @@ def _disk_raster(num, den, raster, full):
 
 @numba.njit(cache=True, nogil=True)
 def splat_and_fill(pidx, pw, didx, dw, values, weights, lut_idx, lut_w, size, raster, full):
-    """Per texel: ``values`` (Q, N) splatted with ``weights`` into the grid's bins
+    """Per texel: ``values`` (N, Q) splatted with ``weights`` into the grid's bins
     (stencil ``pidx``, ``pw``) and onto the disk raster (``didx``, ``dw``); the raster
     filled by push-pull and interpolated at the bin centres (``lut_idx``, ``lut_w``:
     (size, 4)); each bin blends from its own mean towards the filled value as its
