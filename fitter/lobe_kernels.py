@@ -66,6 +66,16 @@ def lobes_times_ratio(beta, feats, cos4, ratio, region):
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _positive_max(e):
+    """E_max: the largest positive entry of one texel's ``e`` (Q,), 0 where none is."""
+    emax = 0.0
+    for j in range(e.shape[0]):
+        if e[j] > 0.0:
+            emax = max(emax, e[j])
+    return emax
+
+
 @numba.njit(cache=True, nogil=True)
 def lobe_normal_equations(e_t, weight_t, feats_t, cos4_t, power):
     """The weighted least squares of one lobe (:func:`fitter.prior.fit_lobe`), per texel:
@@ -77,10 +87,7 @@ def lobe_normal_equations(e_t, weight_t, feats_t, cos4_t, power):
     wsum, y_min = np.zeros(n), np.full(n, np.inf)
     for t in range(n):
         e = e_t[t]
-        emax = 0.0
-        for j in range(q):
-            if e[j] > 0.0:
-                emax = max(emax, e[j])
+        emax = _positive_max(e)
         for j in range(q):
             ej = e[j]
             if not ej > 0.0:
@@ -124,10 +131,7 @@ def lobe_misfits(e_t, fit_t, weight_t, power):
     misfit, noise = np.empty(n), np.empty(n)
     for t in range(n):
         e = e_t[t]
-        emax = 0.0
-        for j in range(q):
-            if e[j] > 0.0:
-                emax = max(emax, e[j])
+        emax = _positive_max(e)
         s_wrr = s_w = s_pdd = s_p = 0.0
         w_prev = r_prev = 0.0
         for j in range(q):
