@@ -8,7 +8,8 @@ and the order of every sum, is that of the numpy forms they replace, so the resu
 the same to the bit. The per-sample kernels take *texel-major* (N, Q) arrays: a texel's
 samples lie side by side. Walking one texel's samples down a (Q, N) array instead jumps
 N × 8 bytes per sample, and at a power-of-two N (the default chunks) every such jump
-lands in the same cache set: the normal equations ran 5-10 times slower that way.
+lands in the same cache set: reading them so took 5 to 25 times as long (docs/benchmarks.md,
+"The prior fits texel-major").
 :func:`fitter.splat_kernels.transposed` turns one layout into the other.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ import math
 
 import numba
 import numpy as np
+
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _lobes_at(f, beta, t):

@@ -34,6 +34,7 @@ def transposed(a):
                     out[j, i] = a[i, j]
     return out
 
+
 @numba.njit(cache=True, nogil=True)
 def _accumulate(idx, w, values, weights, t, num, den):
     """Texel ``t``'s weighted splat into ``num`` (Σ w v) and ``den`` (Σ w)."""
