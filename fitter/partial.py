@@ -411,7 +411,7 @@ class PartialNDFFit:
         g = self.grid
         prior_s = transposed(lobe.evaluate(c.feats_t, c.cos4_t))
         if with_ratio:
-            filled = splat_and_fill(g, c.splat, c.splat_disk, *lobe_ratio(c.valid, e, prior_s))
+            filled = splat_and_fill(g, c.splat, c.splat_disk, *lobe_ratio(c.valid, e, prior_s), c.region)
             tables = lobe.times_ratio(*bin_features(g), filled, c.region)
         else:
             tables = np.maximum(lobe.evaluate_shared(*bin_features(g)), 0.0)

@@ -123,15 +123,17 @@ def fill_on_disk(grid: NDFGrid, splat: Splat, values, weights, raster: int = FIL
     return np.asarray(filled @ _bin_disk_lookup(grid, raster))
 
 
-def splat_and_fill(grid: NDFGrid, splat: Splat, splat_disk: Splat, values, weights):
-    """Per-sample ``values`` (Q, N) splatted into the grid's bins (``splat``): (N, grid.size).
+def splat_and_fill(grid: NDFGrid, splat: Splat, splat_disk: Splat, values, weights, region):
+    """Per-sample ``values`` (Q, N) splatted into the grid's bins (``splat``): (N, grid.size),
+    in the bins of ``region`` (N, grid.size) bool, the observed region (0 elsewhere).
     Bins of little sample weight (summed < FULL_WEIGHT) blend towards the values filled
     over the projected disk (:func:`fill_on_disk`, ``splat_disk`` at FILL_RASTER); one
     compiled pass per texel (:func:`fitter.splat_kernels.splat_and_fill`)."""
     raster = int(round(np.sqrt(splat_disk.size)))
     lut_idx, lut_w = _bin_disk_stencil(grid, raster)
     return kernels.splat_and_fill(splat.idx, splat.w, splat_disk.idx, splat_disk.w, _per_sample(values),
-                                  _per_sample(weights), lut_idx, lut_w, grid.size, raster, FULL_WEIGHT)
+                                  _per_sample(weights), lut_idx, lut_w, np.ascontiguousarray(region, bool),
+                                  raster, FULL_WEIGHT)
 
 
 # -- the observed region -------------------------------------------------------------------

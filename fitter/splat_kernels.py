@@ -93,22 +93,39 @@ def gather(idx, w, tables):
 
 
 # -- push-pull (Gortler et al. 1996) on one texel's raster, float32 ------------------------------
+# The pyramid's buffers are made once per call (:func:`pyramid`) and reused for every
+# texel: allocating each level's arrays per texel cost as much as the arithmetic.
 @numba.njit(cache=True, nogil=True)
-def _unpremultiply(vw, w):
-    v = np.empty_like(vw)
+def pyramid(na, nb):
+    """Buffers of push-pull on an ``na`` × ``nb`` raster, finest level first: per level
+    the premultiplied values, the weights, the filled values and the rows of the
+    upsampling from the level below (the coarsest level's are unused)."""
+    ma, mb = (na + 1) // 2, (nb + 1) // 2
+    vws, ws = [np.empty((na, nb), np.float32)], [np.empty((na, nb), np.float32)]
+    vs, rows = [np.empty((na, nb), np.float32)], [np.empty((na, mb), np.float32)]
+    while na > 1 and nb > 1:
+        na, nb = ma, mb
+        ma, mb = (na + 1) // 2, (nb + 1) // 2
+        vws.append(np.empty((na, nb), np.float32))
+        ws.append(np.empty((na, nb), np.float32))
+        vs.append(np.empty((na, nb), np.float32))
+        rows.append(np.empty((na, mb), np.float32))
+    return vws, ws, vs, rows
+
+
+@numba.njit(cache=True, nogil=True)
+def _unpremultiply(vw, w, v):
     for i in range(vw.shape[0]):
         for j in range(vw.shape[1]):
             v[i, j] = vw[i, j] / max(w[i, j], np.float32(1e-30)) if w[i, j] > 0 else np.float32(0.0)
-    return v
 
 
 @numba.njit(cache=True, nogil=True)
-def _pull(vw, w):
-    """The next level down: 2 × 2 block sums (zero beyond odd edges), weights clamped
-    to 1 and the values rescaled with them."""
+def _pull(vw, w, cvw, cw):
+    """The next level down into ``cvw``, ``cw``: 2 × 2 block sums (zero beyond odd
+    edges), weights clamped to 1 and the values rescaled with them."""
     na, nb = vw.shape
-    ma, mb = (na + 1) // 2, (nb + 1) // 2
-    cvw, cw = np.empty((ma, mb), np.float32), np.empty((ma, mb), np.float32)
+    ma, mb = cvw.shape
     for i in range(ma):
         for j in range(mb):
             ws, vs = np.float32(0.0), np.float32(0.0)
@@ -120,16 +137,14 @@ def _pull(vw, w):
             clamp = min(ws, np.float32(1.0))
             cw[i, j] = clamp
             cvw[i, j] = vs * (clamp / max(ws, np.float32(1e-30)))
-    return cvw, cw
 
 
 @numba.njit(cache=True, nogil=True)
-def _push(v, w, coarse):
-    """``v`` (weights ``w``) blended towards the bilinear upsampling of ``coarse``
-    (linear between cell centres, edges clamped; rows first, then columns)."""
+def _push(v, w, coarse, rows):
+    """``v`` (weights ``w``) blended in place towards the bilinear upsampling of
+    ``coarse`` (linear between cell centres, edges clamped; rows first, then columns)."""
     na, nb = v.shape
     ma, mb = coarse.shape
-    rows = np.empty((na, mb), np.float32)
     for i in range(na):
         c = i // 2
         o = max(c - 1, 0) if i % 2 == 0 else min(c + 1, ma - 1)
@@ -141,37 +156,40 @@ def _push(v, w, coarse):
             o = max(c - 1, 0) if j % 2 == 0 else min(c + 1, mb - 1)
             up = np.float32(0.75) * rows[i, c] + np.float32(0.25) * rows[i, o]
             v[i, j] = w[i, j] * v[i, j] + (np.float32(1.0) - w[i, j]) * up
-    return v
 
 
 @numba.njit(cache=True, nogil=True)
-def push_pull_one(vw, w):
-    """Push-pull of one raster of premultiplied values ``vw`` = v·w (float32): the
-    filled v."""
-    levels = [(vw, w)]
-    while levels[-1][0].shape[0] > 1 and levels[-1][0].shape[1] > 1:
-        levels.append(_pull(levels[-1][0], levels[-1][1]))
-    v = _unpremultiply(levels[-1][0], levels[-1][1])
-    for k in range(len(levels) - 2, -1, -1):
-        v = _push(_unpremultiply(levels[k][0], levels[k][1]), levels[k][1], v)
-    return v
+def _push_pull_levels(vws, ws, vs, rows):
+    """Push-pull of the raster in ``vws[0]``, ``ws[0]`` (premultiplied values, weights):
+    the filled values in ``vs[0]``."""
+    top = len(vws) - 1
+    for k in range(1, top + 1):
+        _pull(vws[k - 1], ws[k - 1], vws[k], ws[k])
+    _unpremultiply(vws[top], ws[top], vs[top])
+    for k in range(top - 1, -1, -1):
+        _unpremultiply(vws[k], ws[k], vs[k])
+        _push(vs[k], ws[k], vs[k + 1], rows[k])
+    return vs[0]
 
 
 @numba.njit(cache=True, nogil=True)
 def push_pull(vw, w):
     """Push-pull of N rasters (N, a, b) of premultiplied values (float32)."""
     out = np.empty_like(vw)
+    vws, ws, vs, rows = pyramid(vw.shape[1], vw.shape[2])
     for t in range(vw.shape[0]):
-        out[t] = push_pull_one(vw[t], w[t])
+        vws[0][:] = vw[t]
+        ws[0][:] = w[t]
+        out[t] = _push_pull_levels(vws, ws, vs, rows)
     return out
 
 
 # -- the ratio table of fitter.splat.splat_and_fill ------------------------------------------------
 @numba.njit(cache=True, nogil=True)
-def _disk_raster(num, den, raster, full):
-    """The disk raster's means and weights min(Σw / ``full``, 1), premultiplied,
-    float32, as push-pull takes them."""
-    vw, wr = np.empty((raster, raster), np.float32), np.empty((raster, raster), np.float32)
+def _disk_raster(num, den, full, vw, wr):
+    """The disk raster's means and weights min(Σw / ``full``, 1) into ``vw``, ``wr``,
+    premultiplied, float32, as push-pull takes them."""
+    raster = vw.shape[0]
     for i in range(raster):
         for j in range(raster):
             c = i * raster + j
@@ -180,35 +198,47 @@ def _disk_raster(num, den, raster, full):
             v = np.float32(num[c] / max(d, 1e-300)) if d > 0.0 and wc > 0 else np.float32(0.0)
             wr[i, j] = wc
             vw[i, j] = v * wc
-    return vw, wr
 
 
 @numba.njit(cache=True, nogil=True)
-def splat_and_fill(pidx, pw, didx, dw, values, weights, lut_idx, lut_w, size, raster, full):
+def splat_and_fill(pidx, pw, didx, dw, values, weights, lut_idx, lut_w, region, raster, full):
     """Per texel: ``values`` (N, Q) splatted with ``weights`` into the grid's bins
     (stencil ``pidx``, ``pw``) and onto the disk raster (``didx``, ``dw``); the raster
     filled by push-pull and interpolated at the bin centres (``lut_idx``, ``lut_w``:
     (size, 4)); each bin blends from its own mean towards the filled value as its
-    summed weight falls below ``full`` (fitter.splat.FULL_WEIGHT). Returns (N, size)."""
-    n = pidx.shape[0]
-    out = np.empty((n, size))
+    summed weight falls below ``full`` (fitter.splat.FULL_WEIGHT). Only the bins of
+    ``region`` (N, size) are filled (the others are 0): the fit uses no other, and a
+    texel with no bin below ``full`` there needs no push-pull. Returns (N, size)."""
+    n, size = region.shape
+    out = np.zeros((n, size))
     num, den = np.empty(size), np.empty(size)
     cnum, cden = np.empty(raster * raster), np.empty(raster * raster)
+    vws, ws, vs, rows = pyramid(raster, raster)
     for t in range(n):
         num[:] = 0.0
         den[:] = 0.0
-        cnum[:] = 0.0
-        cden[:] = 0.0
         _accumulate(pidx, pw, values, weights, t, num, den)
-        _accumulate(didx, dw, values, weights, t, cnum, cden)
-        vw, wr = _disk_raster(cnum, cden, raster, full)
-        filled = push_pull_one(vw, wr).ravel()
+        thin = False
         for b in range(size):
-            fill = 0.0
-            for k in range(4):
-                fill += filled[lut_idx[b, k]] * lut_w[b, k]
+            if region[t, b] and den[b] < full:
+                thin = True
+                break
+        filled = vs[0].ravel()
+        if thin:
+            cnum[:] = 0.0
+            cden[:] = 0.0
+            _accumulate(didx, dw, values, weights, t, cnum, cden)
+            _disk_raster(cnum, cden, full, vws[0], ws[0])
+            filled = _push_pull_levels(vws, ws, vs, rows).ravel()
+        for b in range(size):
+            if not region[t, b]:
+                continue
             d = den[b]
             polar = num[b] / max(d, 1e-300) if d > 0.0 else 0.0
             wb = min(d / full, 1.0)
+            fill = 0.0
+            if wb < 1.0:
+                for k in range(4):
+                    fill += filled[lut_idx[b, k]] * lut_w[b, k]
             out[t, b] = wb * polar + (1.0 - wb) * fill
     return out

@@ -79,7 +79,7 @@ def held_out_errors(grid, c, e, prior_s, scale, folds):
     err_table, err_lobe = [], []
     for f in np.unique(folds):
         held = (folds == f)[:, None]
-        filled = splat_and_fill(grid, c.splat, c.splat_disk, ratio, np.where(held, 0.0, weight))
+        filled = splat_and_fill(grid, c.splat, c.splat_disk, ratio, np.where(held, 0.0, weight), c.region)
         ratio_bins = np.where(c.region & (filled > 0), filled, 1.0)
         predicted = prior_s * c.splat.gather(ratio_bins)
         err_table.append(np.sum(np.where(held, scale * (predicted - e), 0.0) ** 2, 0))
