@@ -5,6 +5,7 @@ so ``fit-material --help`` is fast and one broken piece does not take down the r
 """
 from __future__ import annotations
 
+import errno
 import importlib
 import sys
 
@@ -42,7 +43,8 @@ def cli():
 
 
 def main(argv=None):
-    """Entry point: a clear one-line error and exit status 2 for bad input files."""
+    """Entry point: a clear one-line error and exit status 2 for bad input files, 1 for
+    a full disk."""
     from fitter.heap import keep_freed_memory
 
     keep_freed_memory()       # the fit's large temporaries would page-fault on every iteration
@@ -51,6 +53,13 @@ def main(argv=None):
     except FormatError as e:
         click.echo(f"error: {e}", err=True)
         sys.exit(2)
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        click.echo(f"error: {e.filename or 'writing a file'}: {e.strerror}. Free space there (or give "
+                   "`fit --work` a folder on another disk) and run the same command again: it resumes "
+                   "from the checkpoints already written", err=True)
+        sys.exit(1)
     except click.exceptions.Abort:
         sys.exit(130)
     except click.ClickException as e:

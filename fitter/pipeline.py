@@ -39,13 +39,14 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from microfacet.capture import Manifest
-from microfacet.files import write_atomic, write_npz_atomic
+from microfacet.files import new_memmap, write_atomic, write_npz_atomic
 from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import Material
 from microfacet.streaming import read_rows, release
@@ -94,6 +95,29 @@ def _prepare_work(work: Path, key: str, restart: bool) -> None:
     work.mkdir(parents=True, exist_ok=True)
     if not meta.is_file():
         meta.write_text(json.dumps({"key": key}) + "\n")
+
+
+def work_bytes(n: int, q: int, grid: NDFGrid, stages: int, synthesis: bool) -> int:
+    """The work folder's size at the end of a fit of ``n`` texels × ``q`` images on
+    ``grid``: per stage (the η search, the partial fit, the refit or second pass) its
+    checkpoints and its gathered arrays, a float32 table and a bool mask per texel each
+    (5 bytes a bin, twice), synthesis's maps (5 bytes a bin; its representatives, about
+    one texel in 100, aside) and the sample cache (RGB float32 and a flag: 13 bytes a
+    sample). A kept work folder measured 25.3 bytes a bin and 13.0 a sample
+    (docs/benchmarks.md)."""
+    return n * (grid.size * (10 * stages + 5 * synthesis) + 13 * q)
+
+
+def _warn_if_short_of_space(work: Path, need: int) -> None:
+    """Warn when the disk of ``work`` has less free than the ``need`` bytes
+    (:func:`work_bytes`) that the folder does not hold yet: a full disk stops the fit
+    midway (its checkpoints kept: the same command then resumes)."""
+    held = sum(f.stat().st_size for f in work.rglob("*") if f.is_file())
+    free = shutil.disk_usage(work).free
+    if free < need - held:
+        warnings.warn(f"{work}: this fit's work folder grows to about {need / 1e9:.1f} GB and its disk has "
+                      f"{free / 1e9:.1f} GB free; give --work a folder on a bigger disk (a full disk stops "
+                      f"the fit; the same command then resumes from its checkpoints)", stacklevel=3)
 
 
 @dataclass(frozen=True)
@@ -193,8 +217,7 @@ def _gather(stage, chunks, work, n):
         with np.load(c.checkpoint, allow_pickle=False) as z:
             for k in _MAPPED:
                 if k not in out:
-                    out[k] = np.lib.format.open_memmap(work / f"{stage}.{k}.npy", mode="w+",
-                                                       dtype=z[k].dtype, shape=(n,) + z[k].shape[1:])
+                    out[k] = new_memmap(work / f"{stage}.{k}.npy", z[k].dtype, (n,) + z[k].shape[1:])
                 out[k][c.texels] = z[k]
                 release(out[k][c.texels])     # written: out of the resident set
             for k in small:
@@ -309,6 +332,9 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
                "strict": strict}
     work = Path(work) if work else out.parent / f".{out.name}.work"
     _prepare_work(work, _work_key(capture, manifest, options), restart)
+    stages = 1 + (eta_pooling == "likelihood") + (synthesis or (eta_pooling == "median" and manifest.n_cameras > 1))
+    _warn_if_short_of_space(work, work_bytes(int(np.prod(manifest.sample.texels)), len(manifest.images), grid,
+                                             stages, synthesis))
     kw = dict(max_iter=max_iter, tol=tol, lobes=lobes, eta=eta, chunk=chunk, lobe_fallback=lobe_fallback)
 
     with ChunkEngine(jobs, scheduler, progress) as engine:     # one Dask client for all stages

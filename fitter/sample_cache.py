@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from microfacet.capture import Manifest
+from microfacet.files import new_memmap
 from microfacet.occlusion import occluded
 from microfacet.radiometry import brdf_from_radiance, light_directions
 
@@ -67,8 +68,8 @@ def write_sample_cache(capture, manifest: Manifest, folder, strict: bool = False
     folder.mkdir(parents=True, exist_ok=True)
     rows, cols = texel_indices(manifest)
     shape = (len(manifest.images), rows.size)
-    rho = np.lib.format.open_memmap(folder / "rho.tmp.npy", "w+", np.float32, shape + (3,))
-    valid = np.lib.format.open_memmap(folder / "valid.tmp.npy", "w+", bool, shape)
+    rho = new_memmap(folder / "rho.tmp.npy", np.float32, shape + (3,))
+    valid = new_memmap(folder / "valid.tmp.npy", bool, shape)
     report = {}
     bar = None
     if progress:

@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from microfacet.files import new_memmap
 from microfacet.grid import NDFGrid
 
 from .fallback import reachable_rings
@@ -82,7 +83,7 @@ def _outputs(workdir, n, grid):
             a = np.load(p, mmap_mode="r+")
             if a.shape == shp:
                 return a
-        return np.lib.format.open_memmap(p, mode="w+", dtype=dtype, shape=shp)
+        return new_memmap(p, dtype, shp)
     return (mm("tables", np.float32, shape), mm("synthesized", bool, shape),
             mm("confidence", np.float32, (n,)), mm("complete", bool, (n,)))
 

@@ -44,16 +44,44 @@ def atomic_path(path: Path):
 
 def write_atomic(path, write) -> Path:
     """``write(f)`` into a temporary binary file beside ``path``, then rename it to
-    ``path``: a crash never leaves ``path`` half-written."""
+    ``path``: a crash never leaves ``path`` half-written. An OSError of the write names
+    ``path`` (a full disk, for one)."""
     path = Path(path)
     tmp = atomic_path(path)
     try:
         with open(tmp, "wb") as f:
             write(f)
         os.replace(tmp, path)
+    except OSError as e:
+        raise _naming(e, path) from e
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+def new_memmap(path, dtype, shape) -> np.memmap:
+    """A new .npy file at ``path`` mapped for writing (``np.lib.format.open_memmap``),
+    its blocks reserved on disk at once: pages written into a sparse file on a full
+    disk kill the process with SIGBUS, where a reservation that does not fit raises an
+    OSError (naming ``path``) before anything is written."""
+    path = Path(path)
+    try:
+        a = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+        if hasattr(os, "posix_fallocate") and path.stat().st_size:
+            fd = os.open(path, os.O_RDWR)
+            try:
+                os.posix_fallocate(fd, 0, path.stat().st_size)
+            finally:
+                os.close(fd)
+    except OSError as e:
+        raise _naming(e, path) from e
+    return a
+
+
+def _naming(e: OSError, path: Path) -> OSError:
+    """``e`` with ``path`` as its file name where it names none (an error of a write to
+    an open file object, such as a full disk's, carries no name)."""
+    return e if e.filename else type(e)(e.errno, e.strerror, str(path))
 
 
 def write_text_atomic(path, text: str) -> Path:

@@ -132,6 +132,53 @@ def test_fit_resumes_from_checkpoints(capture, tmp_path, capsys, monkeypatch):
         main(args + ["--iterations", "5"])
 
 
+def test_a_full_disk_is_a_clear_error_and_the_fit_resumes(capture, tmp_path, capsys, monkeypatch):
+    """The disk fills while the second chunk's checkpoint is written: a one-line error
+    naming the file, exit status 1, the first checkpoint kept; the same command then
+    finishes from it."""
+    import errno
+    folder, _ = capture
+    out, work = tmp_path / "mat", tmp_path / "work"
+    args = ["fit", str(folder), "-o", str(out), "--no-synthesis", "--chunk", "4", "--work", str(work)]
+    savez, calls = np.savez, []
+
+    def fills(f, **arrays):
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        savez(f, **arrays)
+    monkeypatch.setattr(np, "savez", fills)
+    code, _, err = _run(args, capsys)
+    assert code == 1 and "No space left on device" in err and "run the same command again" in err
+    assert str(work / "fit_") in err and "Traceback" not in err
+    assert len(list(work.glob("fit_*.npz"))) == 1 and not out.exists()
+    monkeypatch.setattr(np, "savez", savez)
+    assert _run(args, capsys)[0] == 0
+    assert Material.load(out).ndf.shape[0] == 12
+
+
+@pytest.mark.parametrize("synthesis", [False, True])
+def test_the_work_folder_grows_to_what_work_bytes_says(capture, tmp_path, capsys, synthesis):
+    """fitter.pipeline.work_bytes, the size the short-of-space warning checks against,
+    is what a kept work folder holds (within 5 %: the files' headers), but for synthesis's
+    representatives (about one texel in 100, a few at this size)."""
+    folder, mat = capture
+    work = tmp_path / "work"
+    args = ["fit", str(folder), "-o", str(tmp_path / "mat"), "--chunk", "4", "--work", str(work), "--keep-work"]
+    assert _run(args + ([] if synthesis else ["--no-synthesis"]), capsys)[0] == 0
+    held = sum(f.stat().st_size for f in work.rglob("*") if f.is_file() and f.name != "synthesis_reps.npz")
+    want = pipeline.work_bytes(mat.width * mat.height, len(Manifest.load(folder).images), DEFAULT_GRID,
+                               2 if synthesis else 1, synthesis)
+    assert abs(held / want - 1) < 0.05
+
+
+def test_a_disk_short_of_the_work_folder_is_warned_about(capture, tmp_path, monkeypatch):
+    folder, _ = capture
+    monkeypatch.setattr(pipeline.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**6, 10**6, 1000))
+    with pytest.warns(UserWarning, match="grows to about .* GB and its disk has 0.0 GB free"):
+        pipeline.fit_capture(folder, tmp_path / "mat", synthesis=False, progress=False, max_iter=2)
+
+
 def test_checkpoints_of_another_chunk_size_are_not_reused(capture, tmp_path, capsys):
     """Checkpoints are named by texel range: a rerun with another --chunk refits what
     does not match instead of stitching chunks of the wrong size together."""
