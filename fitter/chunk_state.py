@@ -79,8 +79,5 @@ def per_texel_options(fit, n: int) -> dict:
     eta, held = texels(fit.eta, np.float64), texels(fit.held_albedo, np.float64, (3,))
     if held is not None and not np.all(((held >= 0.0) & (held <= 1.0)).all(1) | np.isnan(held).all(1)):
         raise ValueError("held_albedo must be in [0, 1] per texel, or NaN in all 3 channels where not held")
-    counts = texels(fit.lobe_counts, np.int64)
-    if counts is not None and (fit.lobes != "auto" or not np.isin(counts, (1, 2)).all()):
-        raise ValueError("lobe_counts needs lobes='auto' and holds 1 or 2 per texel")
     return {"eta": eta, "joint_texels": None if eta is None else texels(fit.joint_texels, bool),
-            "held_albedo": held, "lobe_counts": counts}
+            "held_albedo": held}

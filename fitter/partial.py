@@ -85,11 +85,6 @@ class PartialNDFFit:
         refit gives the partial fit's a_d where that fit held it at the GGX albedo
         (``albedo_held_``, :func:`fitter.diffuse.hold_broad`), which a refit of one round
         would not do again.
-    lobe_counts : None or (N,) int array
-        With ``lobes`` "auto": each texel's lobe count (1 or 2), held from the start
-        instead of chosen at the end of round 0. The pipeline's refit gives the partial
-        fit's ``lobe_count_``: the count is chosen once, as η is, and a refit that chose
-        again would fit both priors in every iteration of its one round.
     min_samples : int
         Valid samples a texel needs to be fitted.
     lobes : int or "auto"
@@ -147,7 +142,7 @@ class PartialNDFFit:
     def __init__(self, grid: NDFGrid = DEFAULT_GRID, max_iter: int = 30, tol: float = 1e-4,
                  diffuse_percentile: float = 5.0, n_eta: int = 16, chunk: int = 2048,
                  raster: int = 32, close: int = 1, init=None, eta=None, joint_texels=None,
-                 held_albedo=None, lobe_counts=None, min_samples: int = 16,
+                 held_albedo=None, min_samples: int = 16,
                  lobes: int | str = 1, sweeps: int = 10, warm_sweeps: int = 6,
                  dim_fraction: float = 0.25, eta_rounds: int = 2, diffuse: str = "prior",
                  eta_tolerance: float = ETA_TOLERANCE, eta_misfit: bool = False,
@@ -156,7 +151,7 @@ class PartialNDFFit:
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
         self.raster, self.close, self.init, self.eta = raster, close, init, eta
         self.joint_texels = joint_texels
-        self.held_albedo, self.lobe_counts = held_albedo, lobe_counts
+        self.held_albedo = held_albedo
         self.min_samples, self.lobes = min_samples, lobes
         self.sweeps, self.warm_sweeps = sweeps, warm_sweeps
         self.dim_fraction, self.eta_rounds, self.diffuse = dim_fraction, eta_rounds, diffuse
@@ -280,7 +275,7 @@ class PartialNDFFit:
         tables = c.base if self.init is None else np.broadcast_to(
             g.normalise(np.asarray(self.init, np.float64).reshape(-1, g.size)), (n, g.size))
         eta = measured_eta(c, np.full(n, ETA_START)) if fixed_eta is None else np.array(fixed_eta, np.float64)
-        return Start(eta, texel["lobe_counts"], ggx, hold, diffuse, tables, None, None)
+        return Start(eta, None, ggx, hold, diffuse, tables, None, None)
 
     def _next_start(self, s: TexelSamples, c: ChunkInputs, r: Round, first: bool) -> Start:
         """The round after ``r``: η searched (on a coarse grid after round 0, ``first``)

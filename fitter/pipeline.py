@@ -73,9 +73,9 @@ ONE_VIEW = ("one camera: every light gives a texel one half vector, so its sampl
             "shadowing come from the shape prior, not from the data")
 
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "residual", "eta_misfit", "parametric",
-           "joint", "eta_determined", "albedo_held", "lobe_count", "history")
+           "joint", "eta_determined", "albedo_held", "history")
 # the checkpoints' layout: a work folder of another one is stale, not resumed
-_WORK_FORMAT = 3
+_WORK_FORMAT = 2
 
 
 def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
@@ -372,8 +372,6 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         kw["eta"] = np.asarray(first["eta"], np.float64)   # one round, no η search
     # at the held η the joint fit stays a candidate where the texel's own determined η
     kw["joint_texels"] = np.asarray(first["eta_determined"], bool)
-    if kw["lobes"] == "auto":   # chosen once, as η is (PartialNDFFit's lobe_counts)
-        kw["lobe_counts"] = np.asarray(first["lobe_count"], np.int64)
     if synthesis:           # a_d that the partial fit held stays held (one round would free it)
         kw["held_albedo"] = np.where(np.asarray(first["albedo_held"], bool)[:, None], first["albedo"], np.nan)
         from .synthesis import synthesize

@@ -336,27 +336,6 @@ def test_refit_keeps_the_a_d_the_partial_fit_held(tmp_path):
         PartialNDFFit(held_albedo=np.full((s.n_texels, 3), 1.5)).fit(s)
 
 
-def test_refit_holds_the_lobe_counts_it_is_given(tmp_path):
-    """The pipeline's refit holds the partial fit's lobe counts (``lobe_counts``) as it
-    holds η: on a satin (two lobes) it keeps them and recovers D as well as a refit that
-    chooses again, and a count it is given is held whatever the data say."""
-    satin = _material("satin2", 0.15, 0.3, (2, 2), rotation=30.0)
-    s = extract_samples(_capture(tmp_path / "satin", satin, (2, 2)))
-    fit = PartialNDFFit(lobes="auto").fit(s)
-    assert np.all(fit.lobe_count_ == 2)
-    completed = satin.texel_ndfs(s.rows, s.cols).reshape(s.n_texels, *DEFAULT_GRID.shape)
-    held = refit(s, completed, lobes="auto", eta=fit.eta_, lobe_counts=fit.lobe_count_)
-    free = refit(s, completed, lobes="auto", eta=fit.eta_)
-    np.testing.assert_array_equal(held.lobe_count_, fit.lobe_count_)
-    e_held, e_free = _errors(held, s, satin), _errors(free, s, satin)
-    assert e_held["ndf"].max() < 0.05 and e_held["ndf"].max() < e_free["ndf"].max() + 0.005
-    one = refit(s, completed, lobes="auto", eta=fit.eta_, lobe_counts=np.ones(s.n_texels, int))
-    assert np.all(one.lobe_count_ == 1)
-    for counts, lobes in ((np.full(s.n_texels, 3), "auto"), (fit.lobe_count_, 2)):
-        with pytest.raises(ValueError, match="lobe_counts"):
-            refit(s, completed, lobes=lobes, lobe_counts=counts)
-
-
 # -- building blocks -------------------------------------------------------------------------
 def test_push_pull_keeps_known_values_and_fills_holes():
     rng = np.random.default_rng(0)
