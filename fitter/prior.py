@@ -24,7 +24,7 @@ from functools import lru_cache
 import numpy as np
 
 from . import lobe_kernels as kernels
-from .splat_kernels import transposed
+from .splat_kernels import texel_major
 
 #: Samples with E below this fraction of the texel's peak carry no weight in the lobe fit.
 SIGNAL_FLOOR = 1e-3
@@ -183,7 +183,7 @@ def noise_misfit(e, e_fit, weight):
     Consecutive samples are neighbouring LEDs of one gantry step, close in h, so a smooth
     misfit of the prior cancels in their difference and noise does not. (Q, N) arrays,
     as the fit holds its samples."""
-    return _misfits(*(transposed(np.asarray(a, np.float64)) for a in (e, e_fit, weight)))[1]
+    return _misfits(*(texel_major(a) for a in (e, e_fit, weight)))[1]
 
 
 # -- sums of lobes -------------------------------------------------------------------------
@@ -271,7 +271,7 @@ def fit_prior(e, weight, feats_t, cos4, lobes, sweeps: int, warm: LobeFit | None
     per-texel ``counts`` once chosen) for estimates ``e`` and ``weight`` (Q, N, as the
     fit holds its samples; fitted texel-major), features (N, Q, 6) and cos⁴θ (N, Q),
     warm-started from the fit ``warm`` (its two-lobe fit, for "auto")."""
-    e, weight = (transposed(np.asarray(a, np.float64)) for a in (e, weight))
+    e, weight = texel_major(e), texel_major(weight)
     if lobes == "auto":
         init = None if warm is None else (warm.pair if warm.pair is not None else warm.beta)
         return fit_lobes_auto(e, weight, feats_t, cos4, counts, sweeps, init)

@@ -51,21 +51,17 @@ class Splat:
 
     def __call__(self, values, weights):
         """Weighted means (0 where no weight) and summed weights, both (N, size)."""
-        return kernels.splat_sums(self.idx, self.w, _per_sample(values), _per_sample(weights), self.size)
+        return kernels.splat_sums(self.idx, self.w, kernels.texel_major(values), kernels.texel_major(weights),
+                                  self.size)
 
     def weights(self, weights):
         """The summed weights alone (N, size), as :meth:`__call__` returns them."""
-        return kernels.splat_weights(self.idx, self.w, _per_sample(weights), self.size)
+        return kernels.splat_weights(self.idx, self.w, kernels.texel_major(weights), self.size)
 
     def gather(self, tables):
         """The adjoint of splatting: flat tables (N, size) interpolated bilinearly at the
         samples, (Q, N) (the lookup ``eval`` makes, on the stencil's own cells)."""
         return kernels.transposed(kernels.gather(self.idx, self.w, np.ascontiguousarray(tables, np.float64)))
-
-
-def _per_sample(a):
-    """Per-sample values (Q, N) as the kernels take them: texel-major (N, Q) float64."""
-    return kernels.transposed(np.asarray(a, np.float64))
 
 
 # -- push-pull (Gortler et al. 1996) -------------------------------------------------------
@@ -131,8 +127,8 @@ def splat_and_fill(grid: NDFGrid, splat: Splat, splat_disk: Splat, values, weigh
     compiled pass per texel (:func:`fitter.splat_kernels.splat_and_fill`)."""
     raster = int(round(np.sqrt(splat_disk.size)))
     lut_idx, lut_w = _bin_disk_stencil(grid, raster)
-    return kernels.splat_and_fill(splat.idx, splat.w, splat_disk.idx, splat_disk.w, _per_sample(values),
-                                  _per_sample(weights), lut_idx, lut_w, np.ascontiguousarray(region, bool),
+    return kernels.splat_and_fill(splat.idx, splat.w, splat_disk.idx, splat_disk.w, kernels.texel_major(values),
+                                  kernels.texel_major(weights), lut_idx, lut_w, np.ascontiguousarray(region, bool),
                                   raster, FULL_WEIGHT)
 
 

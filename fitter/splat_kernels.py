@@ -35,6 +35,12 @@ def transposed(a):
     return out
 
 
+def texel_major(a):
+    """Per-sample values (Q, N), as the fit holds them, texel-major (N, Q) float64, as
+    the kernels take them."""
+    return transposed(np.asarray(a, np.float64))
+
+
 @numba.njit(cache=True, nogil=True)
 def _accumulate(idx, w, values, weights, t, num, den):
     """Texel ``t``'s weighted splat into ``num`` (Σ w v) and ``den`` (Σ w)."""
