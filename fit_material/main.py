@@ -8,6 +8,7 @@ from __future__ import annotations
 import errno
 import importlib
 import sys
+import warnings
 
 import click
 
@@ -42,12 +43,17 @@ def cli():
     (example-based microfacet synthesis, Wang et al. 2008)."""
 
 
+def _one_line(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {message}\n"
+
+
 def main(argv=None):
     """Entry point: a clear one-line error and exit status 2 for bad input files, 1 for
     a full disk."""
     from fitter.heap import keep_freed_memory
 
     keep_freed_memory()       # the fit's large temporaries would page-fault on every iteration
+    warnings.formatwarning = _one_line    # the library's warnings, as the commands print theirs
     try:
         cli.main(args=argv, standalone_mode=False)
     except FormatError as e:

@@ -115,9 +115,13 @@ def _warn_if_short_of_space(work: Path, need: int) -> None:
     held = sum(f.stat().st_size for f in work.rglob("*") if f.is_file())
     free = shutil.disk_usage(work).free
     if free < need - held:
-        warnings.warn(f"{work}: this fit's work folder grows to about {need / 1e9:.1f} GB and its disk has "
-                      f"{free / 1e9:.1f} GB free; give --work a folder on a bigger disk (a full disk stops "
+        warnings.warn(f"{work}: this fit's work folder grows to about {_size(need)} and its disk has "
+                      f"{_size(free)} free; give --work a folder on a bigger disk (a full disk stops "
                       f"the fit; the same command then resumes from its checkpoints)", stacklevel=3)
+
+
+def _size(nbytes: int) -> str:
+    return f"{nbytes / 1e9:.1f} GB" if nbytes >= 1e9 else f"{nbytes / 1e6:.1f} MB"
 
 
 @dataclass(frozen=True)
