@@ -108,6 +108,12 @@ def work_bytes(n: int, q: int, grid: NDFGrid, stages: int, synthesis: bool) -> i
     return n * (grid.size * (10 * stages + 5 * synthesis) + 13 * q)
 
 
+def _pools_median(eta_pooling: str, manifest: Manifest) -> bool:
+    """Whether the fit pools the partial fit's η by material ("median", with several
+    cameras: one camera measures nothing to pool), which takes a second stage."""
+    return eta_pooling == "median" and manifest.n_cameras > 1
+
+
 def _warn_if_short_of_space(work: Path, need: int) -> None:
     """Warn when the disk of ``work`` has less free than the ``need`` bytes
     (:func:`work_bytes`) that the folder does not hold yet: a full disk stops the fit
@@ -336,7 +342,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
                "strict": strict}
     work = Path(work) if work else out.parent / f".{out.name}.work"
     _prepare_work(work, _work_key(capture, manifest, options), restart)
-    stages = 1 + (eta_pooling == "likelihood") + (synthesis or (eta_pooling == "median" and manifest.n_cameras > 1))
+    stages = 1 + (eta_pooling == "likelihood") + (synthesis or _pools_median(eta_pooling, manifest))
     _warn_if_short_of_space(work, work_bytes(int(np.prod(manifest.sample.texels)), len(manifest.images), grid,
                                              stages, synthesis))
     kw = dict(max_iter=max_iter, tol=tol, lobes=lobes, eta=eta, chunk=chunk, lobe_fallback=lobe_fallback)
@@ -368,7 +374,7 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
     partial = dense_material(grid, first, texel_maps(first, w, h), w, h,
                         provenance={"stage": "partial", "capture": str(capture)})
     res, synthesized, confidence, stages = first, None, None, ["partial fit"]
-    pooled = options["eta_pooling"] == "median" and manifest.n_cameras > 1
+    pooled = _pools_median(options["eta_pooling"], manifest)
     if pooled:              # the refit (or, without synthesis, a second pass) holds it
         kw["eta"], clusters = pool_estimates(first, options["eta_clusters"])
         stats["pooled_eta"] = options["pooled_eta"] = clusters

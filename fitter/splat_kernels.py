@@ -229,7 +229,7 @@ def splat_and_fill(pidx, pw, didx, dw, values, weights, lut_idx, lut_w, region, 
             if region[t, b] and den[b] < full:
                 thin = True
                 break
-        filled = vs[0].ravel()
+        filled = vs[0].ravel()      # read at thin bins only, so only after the push-pull below
         if thin:
             cnum[:] = 0.0
             cden[:] = 0.0
