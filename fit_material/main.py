@@ -53,7 +53,7 @@ def main(argv=None):
     from fitter.heap import keep_freed_memory
 
     keep_freed_memory()       # the fit's large temporaries would page-fault on every iteration
-    warnings.formatwarning = _one_line    # the library's warnings, as the commands print theirs
+    formatwarning, warnings.formatwarning = warnings.formatwarning, _one_line   # as the commands print theirs
     try:
         cli.main(args=argv, standalone_mode=False)
     except FormatError as e:
@@ -73,4 +73,6 @@ def main(argv=None):
         sys.exit(e.exit_code)
     except SystemExit:
         raise
+    finally:
+        warnings.formatwarning = formatwarning     # a caller in this process keeps its own
     return 0

@@ -172,17 +172,21 @@ def test_the_work_folder_grows_to_what_work_bytes_says(capture, tmp_path, capsys
     assert abs(held / want - 1) < 0.05
 
 
-def test_a_disk_short_of_the_work_folder_is_warned_about(capture, tmp_path, monkeypatch, capsys):
+def test_a_disk_short_of_the_work_folder_is_warned_about(capture, tmp_path, monkeypatch):
     folder, _ = capture
     monkeypatch.setattr(pipeline.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**6, 10**6, 1000))
     with pytest.warns(UserWarning, match=r"grows to about \d+\.\d MB and its disk has 0.0 MB free"):
         pipeline.fit_capture(folder, tmp_path / "mat", synthesis=False, progress=False, max_iter=2)
     # the command line prints it as it prints its own warnings: one line, no source location
-    import warnings
-    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)   # main() sets it
-    _run(["--help"], capsys)
-    assert warnings.formatwarning("grows to about 53 GB", UserWarning, "pipeline.py", 1) == \
-        "warning: grows to about 53 GB\n"
+    # (in a process of its own: pytest records this one's warnings instead of printing them)
+    import subprocess
+    code = ("import shutil, sys; import fitter.pipeline as p; from fit_material.main import main; "
+            "p.shutil.disk_usage = lambda _: shutil._ntuple_diskusage(10**6, 10**6, 1000); main(sys.argv[1:])")
+    run = subprocess.run([sys.executable, "-c", code, "fit", str(folder), "-o", str(tmp_path / "m2"),
+                          "--no-synthesis", "--iterations", "2"], capture_output=True, text=True)
+    assert run.returncode == 0
+    line = next(x for x in run.stderr.splitlines() if "grows to about" in x)
+    assert line.startswith("warning: ") and "UserWarning" not in run.stderr and "warnings.warn" not in run.stderr
 
 
 def test_checkpoints_of_another_chunk_size_are_not_reused(capture, tmp_path, capsys):
