@@ -7,10 +7,11 @@ values of a concentric anisotropic GGX, no noise), written once into ``--workdir
 reused by later runs; ``--pixels-per-texel`` sets the image size (1.25: about
 1000 × 720 px at 800², 8.6 MB per EXR).
 
-    .venv/bin/python benchmarks/bench_e2e.py [--size 800] [--lights 20 20] [--jobs 2] [--lobes auto]
+    .venv/bin/python benchmarks/bench_e2e.py [--size 800] [--lights 20 20] [--jobs 2] [--lobes auto] [--anchor-stride 4]
                                              [--workdir /tmp/bench_e2e] [--pixels-per-texel 1.25]
 
-``--lobes`` is the fit's prior (``fit --lobes``; "auto", the CLI's default, or 1 or 2).
+``--lobes`` is the fit's prior (``fit --lobes``; "auto", the CLI's default, or 1 or 2);
+``--anchor-stride`` its anchors (``fit --anchor-stride``, by default the CLI's).
 
 Memory is sampled every second as the summed resident set of this process and all its
 descendants (the Dask workers), so a peak between two samples can be missed.
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import psutil
 
+from fitter.anchors import ANCHOR_STRIDE
 from fitter.heap import keep_freed_memory
 from fitter.pipeline import fit_capture
 from microfacet.procedural import tabulate_material
@@ -81,6 +83,8 @@ def main():
     ap.add_argument("--workdir", default="/tmp/bench_e2e")
     ap.add_argument("--pixels-per-texel", type=float, default=1.25)
     ap.add_argument("--lobes", default="auto", type=lambda v: v if v == "auto" else int(v))
+    ap.add_argument("--anchor-stride", type=int, default=ANCHOR_STRIDE,
+                    help="fit --anchor-stride (its default; 1: every texel in full)")
     args = ap.parse_args()
     keep_freed_memory()           # as fit-material does (fitter.heap); its workers follow
     root = Path(args.workdir)
@@ -91,7 +95,7 @@ def main():
     t = time.perf_counter()
     with PeakMemory() as mem:
         r = fit_capture(capture, root / "material", work=root / "work", jobs=args.jobs, lobes=args.lobes,
-                        progress=True, restart=True)
+                        anchor_stride=args.anchor_stride, progress=True, restart=True)
     wall = time.perf_counter() - t
     n = args.size * args.size
     print(f"| texels | images | jobs | wall min | texels/s | samples/s | peak GB (all processes) | stages |")

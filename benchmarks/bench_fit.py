@@ -12,6 +12,11 @@ chunk does the same work, independently of the others.
                                              [--compare-jobs N [--jobs-size 64]]
                                              [--baseline-commit COMMIT]
 
+``--anchor-stride S`` is the fit's (``fit-material fit --anchor-stride``, by default its
+default; :mod:`fitter.anchors`). The timed texels are spread over the sample, so a texel's
+anchor is farther away than in a capture's contiguous chunks (at 64², every other texel:
+one in eight is an anchor, against one in sixteen in a chunk of whole rows).
+
 ``--malloc keep`` (the default) runs with the heap setting ``fit-material`` uses
 (:func:`fitter.heap.keep_freed_memory`); ``--compare-malloc`` runs both settings, each in
 its own process, and prints their ratio.
@@ -65,24 +70,29 @@ def bench_samples(size, lights, chunk, max_chunks, ndf):
     return reference_samples(manifest, mat, texels=sel)
 
 
-def _partial_fit(chunk, lobes):
-    """``PartialNDFFit(chunk, lobes)`` under either name of the lobes parameter (``n_lobes``
-    before the held-out choice of lobe), so that :func:`time_fit` runs at older commits."""
+def _partial_fit(chunk, lobes, anchor_stride):
+    """``PartialNDFFit(chunk, lobes, anchor_stride)`` under either name of the lobes
+    parameter (``n_lobes`` before the held-out choice of lobe), so that :func:`time_fit`
+    runs at older commits; before the anchors (``anchor_stride``) every texel is fitted
+    in full, as it was."""
     import inspect
-    name = "lobes" if "lobes" in inspect.signature(PartialNDFFit).parameters else "n_lobes"
-    return PartialNDFFit(chunk=chunk, **{name: lobes})
+    params = inspect.signature(PartialNDFFit).parameters
+    kw = {"lobes" if "lobes" in params else "n_lobes": lobes}
+    if "anchor_stride" in params:
+        kw["anchor_stride"] = anchor_stride
+    return PartialNDFFit(chunk=chunk, **kw)
 
 
-def time_fit(samples, chunk, lobes, warm_up: bool = False):
+def time_fit(samples, chunk, lobes, anchor_stride: int = 1, warm_up: bool = False):
     """The timed fit of ``samples``: texels/s, samples/s (texels × images), iterations,
     peak traced memory, and the fit. With ``warm_up``, a fit of 16 texels first (compiled
     kernels loaded, lookup caches filled), untimed."""
     if warm_up:
-        _partial_fit(chunk, lobes).fit(samples.subset(slice(0, min(16, samples.n_texels))))
+        _partial_fit(chunk, lobes, anchor_stride).fit(samples.subset(slice(0, min(16, samples.n_texels))))
     n, q = samples.n_texels, samples.n_lights
     tracemalloc.start()
     t0 = time.perf_counter()
-    fit = _partial_fit(chunk, lobes).fit(samples)
+    fit = _partial_fit(chunk, lobes, anchor_stride).fit(samples)
     t_fit = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
@@ -90,11 +100,11 @@ def time_fit(samples, chunk, lobes, warm_up: bool = False):
                 fit_s=t_fit, peak_mib=peak / 2**20), fit
 
 
-def run(size, lights, chunk, max_chunks, lobes, ndf):
+def run(size, lights, chunk, max_chunks, lobes, ndf, anchor_stride):
     t0 = time.perf_counter()
     samples = bench_samples(size, lights, chunk, max_chunks, ndf)
     t_samples = time.perf_counter() - t0
-    r, _ = time_fit(samples, chunk, lobes)
+    r, _ = time_fit(samples, chunk, lobes, anchor_stride)
     return dict(r, size=size, texels=size * size, lights=int(np.prod(lights)),
                 eta_total_s=size * size / r["rate"], samples_s=t_samples)
 
@@ -173,18 +183,18 @@ def _load_samples(path):
         return TexelSamples(**{f.name: z[f.name] for f in dataclasses.fields(TexelSamples) if f.name in z.files})
 
 
-def fit_saved_samples(samples_path, out_path, chunk, lobes) -> None:
+def fit_saved_samples(samples_path, out_path, chunk, lobes, anchor_stride) -> None:
     """The child process of --baseline-commit: :func:`time_fit` on saved samples, the
     fitted arrays to ``out_path``, one JSON line of timings to stdout."""
-    r, fit = time_fit(_load_samples(samples_path), chunk, lobes, warm_up=True)
+    r, fit = time_fit(_load_samples(samples_path), chunk, lobes, anchor_stride, warm_up=True)
     np.savez(out_path, **{k: np.asarray(getattr(fit, k)) for k in COMPARED})
     print(json.dumps(r), flush=True)
 
 
-def _fit_in(tree: Path, samples_path, out_path, chunk, lobes, malloc) -> dict:
+def _fit_in(tree: Path, samples_path, out_path, chunk, lobes, anchor_stride, malloc) -> dict:
     """:func:`fit_saved_samples` in a fresh process that imports the packages of ``tree``."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--fit-saved", str(samples_path), str(out_path),
-           "--chunk", str(chunk), "--lobes", str(lobes), "--malloc", malloc]
+           "--chunk", str(chunk), "--lobes", str(lobes), "--anchor-stride", str(anchor_stride), "--malloc", malloc]
     p = subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(tree)), cwd=tree, capture_output=True, text=True)
     if p.returncode:
         sys.exit(f"the fit in {tree} failed:\n{p.stderr}")
@@ -198,7 +208,7 @@ def _relative_differences(a, b):
     return float(d.max()), float(np.median(d))
 
 
-def compare_commit(commit, sizes, lights, chunk, max_chunks, lobes, ndf, malloc) -> None:
+def compare_commit(commit, sizes, lights, chunk, max_chunks, lobes, ndf, anchor_stride, malloc) -> None:
     """This tree's fit and that of ``commit`` (a temporary worktree), on the same samples."""
     root = Path(__file__).resolve().parents[1]
     sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", commit], check=True,
@@ -217,7 +227,8 @@ def compare_commit(commit, sizes, lights, chunk, max_chunks, lobes, ndf, malloc)
                 _save_samples(samples, path)
                 rows = {}
                 for label, tree in (("this tree", root), (sha, old)):
-                    r = _fit_in(tree, path, Path(tmp) / f"{label.replace(' ', '_')}.npz", chunk, lobes, malloc)
+                    r = _fit_in(tree, path, Path(tmp) / f"{label.replace(' ', '_')}.npz", chunk, lobes, anchor_stride,
+                                malloc)
                     rows[label] = r = dict(r, size=size, lights=int(np.prod(lights)), eta_total_s=size * size / r["rate"],
                                            rss_mib=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
                     print(f"{label:>10} " + _row(r), flush=True)
@@ -240,6 +251,9 @@ def main():
     ap.add_argument("--max-chunks", type=int, default=2)
     ap.add_argument("--lobes", type=lambda v: v if v == "auto" else int(v), default=1,
                     help="lobes of the shape prior: 1, 2, … or auto (fit-material fit's default)")
+    ap.add_argument("--anchor-stride", type=int, default=None, metavar="S",
+                    help="the fit's anchors (fit-material fit --anchor-stride; default its default, "
+                         "1: every texel in full); a commit before them fits every texel in full")
     ap.add_argument("--ndf", default="ggx", help="ground-truth NDF (satin2 with --lobes 2)")
     ap.add_argument("--malloc", choices=["keep", "default"], default="keep",
                     help="heap setting: fit-material's (keep freed memory) or glibc's default")
@@ -252,13 +266,16 @@ def main():
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--fit-saved", nargs=2, metavar=("SAMPLES", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.anchor_stride is None:    # this tree's default (a --fit-saved child is always given one)
+        from fitter.anchors import ANCHOR_STRIDE
+        a.anchor_stride = ANCHOR_STRIDE
     if a.malloc == "keep" and (a.fit_saved or a.baseline_commit):
         keep_freed_memory()
     if a.fit_saved:
-        return fit_saved_samples(*a.fit_saved, a.chunk, a.lobes)
+        return fit_saved_samples(*a.fit_saved, a.chunk, a.lobes, a.anchor_stride)
     if a.baseline_commit:
         return compare_commit(a.baseline_commit, a.sizes, tuple(a.lights), a.chunk, a.max_chunks, a.lobes,
-                              a.ndf, a.malloc)
+                              a.ndf, a.anchor_stride, a.malloc)
     if a.compare_jobs:
         return compare_jobs(a.jobs_size, tuple(a.lights), a.chunk, a.compare_jobs, a.lobes, a.ndf)
     if a.compare_malloc:
@@ -270,7 +287,7 @@ def main():
         print(f"ground truth {a.ndf}, {a.lobes}-lobe prior, chunks of {a.chunk} texels, malloc {a.malloc}")
         print(HEADER)
     for size in a.sizes:
-        r = run(size, tuple(a.lights), a.chunk, a.max_chunks, a.lobes, a.ndf)
+        r = run(size, tuple(a.lights), a.chunk, a.max_chunks, a.lobes, a.ndf, a.anchor_stride)
         r["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(json.dumps(r) if a.json else _row(r), flush=True)
 

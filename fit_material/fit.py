@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from fitter.anchors import ANCHOR_STRIDE
 from fitter.eta_pool import ETA_POOLING, pooled_eta_lines
 from fitter.fit_output import DEFAULT_ATOMS, DENSE_LIMIT
 from fitter.pipeline import SchedulerUnreachable, WorkerDied, fit_capture
@@ -41,6 +42,10 @@ from .options import grid_options, lobes_option
 @click.option("--lobe-fallback/--no-lobe-fallback", default=True, show_default=True,
               help="a texel whose own lobe predicts its held-out samples better than its table "
                    "takes the lobe (flag parametric; docs/fitting.md)")
+@click.option("--anchor-stride", type=click.IntRange(min=1), default=ANCHOR_STRIDE, show_default=True,
+              metavar="S", help="fit in full only the texels whose row and column are multiples of S; "
+                                "the others start from the nearest one and keep its η and lobe count "
+                                "where their misfit matches (docs/fitting.md); 1: every texel in full")
 @grid_options
 @click.option("--no-synthesis", is_flag=True, help="keep the partial NDFs (fallback in unobserved bins)")
 @click.option("--strict", is_flag=True, help="fail on any missing or corrupt image instead of excluding it")
@@ -58,7 +63,8 @@ from .options import grid_options, lobes_option
 @click.option("--scheduler", metavar="ADDRESS", default=None,
               help="fit the chunks on the Dask cluster of this scheduler (tcp://HOST:8786); the "
                    "work folder must be on storage all its workers see")
-def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, eta_pooling, eta_clusters, lobe_fallback, grid,
+def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, eta_pooling, eta_clusters, lobe_fallback,
+        anchor_stride, grid,
         no_synthesis, strict, restart, keep_work, atoms, dense, jobs, scheduler):
     """Fit per-texel partial NDFs, η, k_s and albedo to CAPTURE and write MATERIAL."""
     if eta is not None:
@@ -75,6 +81,7 @@ def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, eta_pooling, eta_c
     try:
         r = fit_capture(capture, out, work=work, chunk=chunk, max_iter=max_iter, tol=tol, lobes=lobes,
                         eta=eta, eta_pooling=eta_pooling, eta_clusters=eta_clusters, lobe_fallback=lobe_fallback,
+                        anchor_stride=anchor_stride,
                         grid=grid, synthesis=not no_synthesis, strict=strict, restart=restart,
                         keep_work=keep_work, jobs=jobs, scheduler=scheduler, dictionary=atoms)
     except (WorkerDied, SchedulerUnreachable) as e:
@@ -84,6 +91,10 @@ def fit(capture, out, work, chunk, max_iter, tol, lobes, eta, eta_pooling, eta_c
     mat = r.material
     click.echo(f"wrote {out}: {mat.width}x{mat.height} texels, mean coverage {mat.coverage.mean():.1%}, "
                f"{mat.provenance['iterations']} iterations, {' + '.join(mat.provenance['stages'])}")
+    anchors = mat.provenance["anchors"]
+    if anchors["stride"] > 1:
+        click.echo(f"anchors every {anchors['stride']} texels: {anchors['followed']} of {mat.width * mat.height} "
+                   f"texels kept their anchor's η and lobe count (the others were fitted in full)")
     for line in pooled_eta_lines(mat.provenance["options"].get("pooled_eta")):
         click.echo(line)
     for line in mat.provenance["undetermined"]:

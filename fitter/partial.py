@@ -16,18 +16,16 @@ texels (matrix products and ``bincount`` scatters, no Python loop per texel):
 5. Iterate: σ(i_q), σ(o) from the current D, exactly as :class:`microfacet.brdf.BRDF`
    renders (:mod:`fitter.sigma`), re-estimate, until the table changes by less than ``tol``.
 6. k_s = ∫ P(h) (h·n) dω over the completed table; D = P / k_s.
-7. η: the largest η within ETA_TOLERANCE of the best misfit of the prior above the noise
-   floor, searched over ops.ETA_FIT_RANGE = [1.2, 20] (:mod:`fitter.eta_search`); or one
-   η per material, pooled by the pipeline (:mod:`fitter.eta_pool`) and given here as ``eta``.
-   With several cameras and a free η, where the texel's joint fit (:mod:`fitter.joint_lobe`)
-   determines η, that η instead, from round 0 on (docs/fitting.md, "The shape prior").
+7. η: the largest η within ETA_TOLERANCE of the prior's best misfit above the noise floor,
+   over ops.ETA_FIT_RANGE (:mod:`fitter.eta_search`); or given (``eta``: pooled by
+   :mod:`fitter.eta_pool`); or, with several cameras, the joint fit's where it determines
+   η (:mod:`fitter.joint_lobe`).
 8. A texel whose lobe predicts its held-out samples better than its table takes the
    lobe (:mod:`fitter.validation`).
 
-The iteration runs in rounds: round 0 at η = ETA_START, then ``eta_rounds`` times an η
-search and the iteration at that η. A round starts from a :class:`~fitter.chunk_state.Start`
-and returns a :class:`~fitter.chunk_state.Round`. With one fixed view, η
-and a_d are identified only through the shape prior (docs/fitting.md). :func:`refit`
+Rounds: round 0 at η = ETA_START, then ``eta_rounds`` times an η search and the iteration
+at that η, each from a :class:`~fitter.chunk_state.Start` to a :class:`~fitter.chunk_state.Round`;
+with ``anchor_stride``, in full only at anchor texels (:mod:`fitter.anchors`). :func:`fitter.refit.refit`
 takes σ and the unobserved bins from the tables that synthesis (§6) completed.
 """
 from __future__ import annotations
@@ -41,6 +39,7 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from . import lobe_kernels
+from .anchors import fit_anchored
 from .chunk_state import ChunkInputs, Round, Start, per_texel_options
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
@@ -105,6 +104,10 @@ class PartialNDFFit:
         with "auto" lobes, set when the count is chosen).
     lobe_fallback : bool
         Step 8: texels whose lobe predicts their held-out samples better take it.
+    anchor_stride, anchor_pooled_eta : int, bool
+        > 1: the rounds in full only where row and column are multiples of it, one round
+        from there elsewhere (:func:`fitter.anchors.fit_anchored`); 1: every texel in full.
+        ``anchor_pooled_eta``: η is pooled afterwards, so anchors lead whatever their η.
     progress : bool
         Show a progress bar over the chunks.
 
@@ -118,8 +121,9 @@ class PartialNDFFit:
         The texel's parameters; ``ok_``: it had enough samples.
     lobe_, lobe_count_ : (N, K, 6), (N,)
         Fallback lobe coefficients (of k_s D; K = 2 for "auto"); lobes each texel uses.
-    albedo_held_ : (N,) bool
-        The texels whose a_d was held at their GGX albedo (:func:`fitter.diffuse.hold_broad`).
+    albedo_held_, followed_ : (N,) bool
+        The texels whose a_d was held at their GGX albedo (:func:`fitter.diffuse.hold_broad`);
+        that kept their anchor's state (``anchor_stride``).
     history_ : array
         Mean relative change of the tables per iteration (all rounds in sequence).
     phase_histories_ : list
@@ -146,7 +150,8 @@ class PartialNDFFit:
                  lobes: int | str = 1, sweeps: int = 10, warm_sweeps: int = 6,
                  dim_fraction: float = 0.25, eta_rounds: int = 2, diffuse: str = "prior",
                  eta_tolerance: float = ETA_TOLERANCE, eta_misfit: bool = False,
-                 diffuse_start: str = "ggx", lobe_fallback: bool = True, progress: bool = False):
+                 diffuse_start: str = "ggx", lobe_fallback: bool = True, anchor_stride: int = 1,
+                 anchor_pooled_eta: bool = False, progress: bool = False):
         self.grid, self.max_iter, self.tol = grid, max_iter, tol
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
         self.raster, self.close, self.init, self.eta = raster, close, init, eta
@@ -157,12 +162,15 @@ class PartialNDFFit:
         self.dim_fraction, self.eta_rounds, self.diffuse = dim_fraction, eta_rounds, diffuse
         self.eta_tolerance, self.eta_misfit = eta_tolerance, eta_misfit
         self.diffuse_start, self.lobe_fallback, self.progress = diffuse_start, lobe_fallback, progress
+        self.anchor_stride, self.anchor_pooled_eta = anchor_stride, anchor_pooled_eta
 
     def _validate(self):
         if not (isinstance(self.max_iter, (int, np.integer)) and self.max_iter >= 1):
             raise ValueError(f"max_iter must be a positive integer, got {self.max_iter!r}")
         if self.lobes != "auto" and not (isinstance(self.lobes, (int, np.integer)) and self.lobes >= 1):
             raise ValueError(f"lobes must be a positive integer or 'auto', got {self.lobes!r}")
+        if not (isinstance(self.anchor_stride, (int, np.integer)) and self.anchor_stride >= 1):
+            raise ValueError(f"anchor_stride must be a positive integer, got {self.anchor_stride!r}")
         if self.diffuse not in ("prior", "percentile"):
             raise ValueError(f"diffuse must be 'prior' or 'percentile', got {self.diffuse!r}")
         if self.diffuse_start not in ("ggx", "percentile"):
@@ -178,7 +186,7 @@ class PartialNDFFit:
             BRDF samples of N texels (:mod:`fitter.samples`).
         base_tables : None or (N, nt, nphi) array
             Completed tables: σ starts from them and they replace the lobe in the
-            unobserved bins (used by :func:`refit`).
+            unobserved bins (used by :func:`fitter.refit.refit`).
 
         Returns
         -------
@@ -200,6 +208,7 @@ class PartialNDFFit:
         self.eta_misfit_ = np.zeros((n, self.n_eta if self.eta_misfit else 0))
         histories, self.phase_histories_ = [], []
         self.albedo_held_ = np.zeros(n, bool)
+        self.followed_ = np.zeros(n, bool)
         per_texel = per_texel_options(self, n)
         starts = range(0, n, self.chunk)
         if self.progress:
@@ -225,13 +234,22 @@ class PartialNDFFit:
         search wander into wrong (η, lobe) basins. ``texel``: the chunk's per-texel
         options (:func:`fitter.chunk_state.per_texel_options`)."""
         fixed_eta = texel["eta"]
+        changes = (fit_anchored(self, s, np.arange(sel.start, sel.stop), texel) if self.anchor_stride > 1
+                   and fixed_eta is None and base_tables is None and texel["held_albedo"] is None else None)
+        if changes is not None:
+            return changes
         c = self._prepare(s, base_tables, fixed_eta, texel["joint_texels"])
-        rounds = [self._round(c, self._first_start(s, c, texel))]
-        for k in range(0 if fixed_eta is not None else self.eta_rounds):
-            rounds.append(self._round(c, self._next_start(s, c, rounds[-1], first=(k == 0))))
+        rounds = self._rounds(s, c, texel)
         self._store(sel, s, c, rounds[-1])
         self.phase_histories_.append([r.changes for r in rounds])
         return np.concatenate([r.changes for r in rounds])
+
+    def _rounds(self, s: TexelSamples, c: ChunkInputs, texel: dict) -> list:
+        """Round 0 and the rounds after each η search (none at a fixed η)."""
+        rounds = [self._round(c, self._first_start(s, c, texel))]
+        for k in range(0 if texel["eta"] is not None else self.eta_rounds):
+            rounds.append(self._round(c, self._next_start(s, c, rounds[-1], first=(k == 0))))
+        return rounds
 
     def _prepare(self, s: TexelSamples, base_tables, fixed_eta=None, joint_texels=None) -> ChunkInputs:
         """The chunk's inputs; a sample counts where it and its half vector lie above the
@@ -388,7 +406,7 @@ class PartialNDFFit:
         """The shape prior for estimates ``e`` = k_s D at the samples of the chunk's
         ``texels`` (all, or indices; ``warm`` and ``counts`` theirs): fitted lobes
         (warm-started from ``warm``; ``counts`` per texel once chosen) with their misfit
-        (:func:`fitter.prior.lobe_misfit`); in :func:`refit` too."""
+        (:func:`fitter.prior.lobe_misfit`); in :func:`fitter.refit.refit` too."""
         sweeps = self.sweeps if warm is None or search else self.warm_sweeps
         t = texels
         return fit_prior(e, signal_weight(c.valid[:, t], e), c.feats_t[t], c.cos4_t[t],
@@ -407,7 +425,7 @@ class PartialNDFFit:
 
     def _tabulate(self, c: ChunkInputs, e, lobe: LobeFit, with_ratio: bool = True):
         """Table of k_s D: prior × push-pulled ratio (1 without ``with_ratio``) in the observed
-        region, the prior (:func:`refit`: the completed table) outside; k_s, D (§5.6)."""
+        region, the prior (:func:`fitter.refit.refit`: the completed table) outside; k_s, D (§5.6)."""
         g = self.grid
         prior_s = transposed(lobe.evaluate(c.feats_t, c.cos4_t))
         if with_ratio:
@@ -427,21 +445,3 @@ def _specular(c: ChunkInputs, diffuse, sig_i, sig_o):
     spec, y = specular_part(c.rho, c.valid, diffuse)
     return spec, y, 4.0 * y * sig_i * sig_o
 
-
-def refit(samples: TexelSamples, completed_tables, grid: NDFGrid = DEFAULT_GRID,
-          **kwargs) -> PartialNDFFit:
-    """Method.md §5 step 5 after synthesis: σ from the completed tables (then from the
-    updated ones); the observed bins, k_s and a_d re-fitted (η too unless ``eta`` holds
-    it, as :func:`fitter.pipeline.fit_capture` does); the unobserved bins from the
-    completed tables, scaled to the observed ones.
-
-    Parameters
-    ----------
-    samples : TexelSamples
-        BRDF samples of N texels.
-    completed_tables : (N, nt, nphi) array
-        The NDFs completed by synthesis (docs/method.md §6), on ``grid``.
-    **kwargs
-        Further :class:`PartialNDFFit` parameters (``max_iter``, ``tol``, ``eta``, ...).
-    """
-    return PartialNDFFit(grid, **kwargs).fit(samples, base_tables=completed_tables)

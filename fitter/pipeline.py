@@ -4,7 +4,7 @@ Pipeline (docs/method.md §5-6): every image read once into the sample cache in 
 folder (:mod:`fitter.sample_cache`); per chunk of texels, its BRDF samples from the cache
 and the partial fit
 (:class:`fitter.partial.PartialNDFFit`); then, unless ``--no-synthesis`` is given,
-synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.partial.refit`
+synthesis (:mod:`fitter.synthesis`) completes the NDFs and :func:`fitter.refit.refit`
 redoes σ, the observed bins, k_s and a_d with the completed tables, holding η
 (docs/method.md §5.5).
 :func:`fit_capture` runs it; ``fit-material fit`` is its command line.
@@ -54,7 +54,9 @@ from microfacet.streaming import read_rows, release
 from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 (fit_material's errors)
 from .eta_pool import ETA_POOLING, pool_estimates, pool_over_materials
 from .fit_output import dense_material, dictionary_material, output_atoms, texel_maps
-from .partial import PartialNDFFit, refit
+from .anchors import ANCHOR_STRIDE
+from .partial import PartialNDFFit
+from .refit import refit
 from .quality import flag_counts
 from .sample_cache import cached_samples, write_sample_cache
 from .samples import summarize_exclusions
@@ -73,9 +75,9 @@ ONE_VIEW = ("one camera: every light gives a texel one half vector, so its sampl
             "shadowing come from the shape prior, not from the data")
 
 _ARRAYS = ("tables", "observed", "ks", "eta", "albedo", "ok", "residual", "eta_misfit", "parametric",
-           "joint", "eta_determined", "albedo_held", "history")
+           "joint", "eta_determined", "albedo_held", "followed", "history")
 # the checkpoints' layout: a work folder of another one is stale, not resumed
-_WORK_FORMAT = 2
+_WORK_FORMAT = 3
 
 
 def _work_key(capture: Path, manifest: Manifest, options: dict) -> str:
@@ -255,7 +257,7 @@ class FitResult:
 def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 30, tol: float = 1e-4,
                 lobes: int | str = "auto", eta: float | None = None, grid: NDFGrid = DEFAULT_GRID,
                 eta_pooling: str = "median", eta_clusters: int = 1, lobe_fallback: bool = True,
-                synthesis: bool = True, strict: bool = False,
+                anchor_stride: int = ANCHOR_STRIDE, synthesis: bool = True, strict: bool = False,
                 restart: bool = False, keep_work: bool = False, jobs: int = 1,
                 scheduler: str | None = None, dictionary: int | None = None, progress: bool = True) -> FitResult:
     """Fit the capture folder ``capture`` and write the material folder ``out``: the
@@ -297,6 +299,10 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
     lobe_fallback : bool
         Texels whose own lobe predicts their held-out samples better than their table
         take the lobe (:mod:`fitter.validation`; flag ``parametric``).
+    anchor_stride : int
+        The partial fit's rounds in full only at texels whose row and column are
+        multiples of this; the others start from their anchor's state and keep it where
+        their misfit matches (:mod:`fitter.anchors`); 1: every texel in full.
     synthesis : bool
         Complete the NDFs by synthesis (docs/method.md §6) and refit.
     strict : bool
@@ -333,12 +339,15 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         jobs = cpu_count()
     if jobs < 1:
         raise ValueError(f"jobs must be ≥ 1 or −1 (one per core), got {jobs}")
+    if not (isinstance(anchor_stride, (int, np.integer)) and anchor_stride >= 1):
+        raise ValueError(f"anchor_stride must be a positive integer, got {anchor_stride!r}")
     if scheduler and jobs > 1:
         raise ValueError("give either jobs > 1 (a local cluster) or a scheduler, not both")
     capture, out = Path(capture), Path(out)
     manifest = Manifest.load(capture)
     options = {"max_iter": max_iter, "tol": tol, "lobes": lobes, "eta": eta, "eta_pooling": eta_pooling,
-               "eta_clusters": eta_clusters, "lobe_fallback": lobe_fallback, "grid": grid.to_json(),
+               "eta_clusters": eta_clusters, "lobe_fallback": lobe_fallback, "anchor_stride": anchor_stride,
+               "grid": grid.to_json(),
                "strict": strict}
     work = Path(work) if work else out.parent / f".{out.name}.work"
     _prepare_work(work, _work_key(capture, manifest, options), restart)
@@ -369,12 +378,13 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         search = run("eta-search", eta_misfit=True, lobe_fallback=False)   # only its misfits count
         kw["eta"], clusters = pool_over_materials(search, options["eta_clusters"])
         stats["pooled_eta"] = options["pooled_eta"] = clusters
-    first = run("fit")
+    pooled = _pools_median(options["eta_pooling"], manifest)
+    first = run("fit", anchor_stride=options["anchor_stride"], anchor_pooled_eta=pooled)
     stats["iterations"] = len(first["history"])
+    stats["followed"] = int(np.count_nonzero(first["followed"]))
     partial = dense_material(grid, first, texel_maps(first, w, h), w, h,
                         provenance={"stage": "partial", "capture": str(capture)})
     res, synthesized, confidence, stages = first, None, None, ["partial fit"]
-    pooled = _pools_median(options["eta_pooling"], manifest)
     if pooled:              # the refit (or, without synthesis, a second pass) holds it
         kw["eta"], clusters = pool_estimates(first, options["eta_clusters"])
         stats["pooled_eta"] = options["pooled_eta"] = clusters
@@ -401,6 +411,8 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         "source": "fit-material fit", "capture": str(capture), "stages": stages,
         "options": options, "fallback": None if synthesis else FALLBACK,
         "iterations": len(res["history"]),
+        # the partial fit's texels that kept their anchor's state (fitter.anchors)
+        "anchors": {"stride": options["anchor_stride"], "followed": stats["followed"]},
         "history": [float(x) for x in res["history"]],
         "texels_without_fit": int(np.count_nonzero(~res["ok"].astype(bool))),
         "fit_flags": flag_counts(maps["fit_flags"]),

@@ -14,6 +14,14 @@ from microfacet.material import FIT_FLAGS, POOR_FIT
 _AT_BOUND = 1e-3
 
 
+def eta_at_bound(eta) -> np.ndarray:
+    """Where η (N,) ran to an end of ops.ETA_FIT_RANGE (in log(η − 1), within _AT_BOUND of
+    the end): the data did not fix it (flag ``eta_at_bound``)."""
+    lo, hi = np.log(np.asarray(ops.ETA_FIT_RANGE) - 1.0)
+    t = np.log(np.maximum(np.asarray(eta, np.float64) - 1.0, 1e-12))
+    return (t <= lo + _AT_BOUND * abs(lo)) | (t >= hi - _AT_BOUND * abs(hi))
+
+
 def bounded_parameters(ks, albedo, eta, ok, residual=None):
     """k_s, a_d and η of N fitted texels made physical, with each texel's flags.
 
@@ -43,9 +51,7 @@ def bounded_parameters(ks, albedo, eta, ok, residual=None):
     eta = np.where(np.isfinite(eta), eta, 1.5)
     flags[(ks > 1.0).any(1)] |= FIT_FLAGS["ks_bounded"]
     flags[((albedo < 0.0) | (albedo > 1.0)).any(1)] |= FIT_FLAGS["albedo_bounded"]
-    lo, hi = np.log(np.asarray(ops.ETA_FIT_RANGE) - 1.0)
-    t = np.log(np.maximum(eta - 1.0, 1e-12))
-    flags[(t <= lo + _AT_BOUND * abs(lo)) | (t >= hi - _AT_BOUND * abs(hi))] |= FIT_FLAGS["eta_at_bound"]
+    flags[eta_at_bound(eta)] |= FIT_FLAGS["eta_at_bound"]
     ok = np.asarray(ok, bool)
     flags[~ok] = FIT_FLAGS["no_fit"]
     if residual is not None:

@@ -56,6 +56,26 @@ def test_fit_writes_a_partial_material(capture, tmp_path, capsys):
     assert not (tmp_path / ".mat.work").exists()          # removed after success
 
 
+def test_anchor_stride_is_recorded_and_1_fits_every_texel_in_full(capture, tmp_path, capsys):
+    """--anchor-stride: the followers' count in the provenance and the summary; the
+    material within the truth's tolerance either way."""
+    folder, truth = capture
+    followed = {}
+    for stride in (2, 1):
+        out = tmp_path / f"mat{stride}"
+        code, stdout, _ = _run(["fit", str(folder), "-o", str(out), "--no-synthesis", "--chunk", "12",
+                                "--anchor-stride", str(stride)], capsys)
+        assert code == 0, stdout
+        mat = Material.load(out)
+        assert mat.provenance["anchors"]["stride"] == stride
+        followed[stride] = mat.provenance["anchors"]["followed"]
+        assert ("kept their anchor's" in stdout) == (stride > 1)
+        assert np.abs(mat.eta - 1.5).max() < 0.05 and np.abs(mat.ks / 0.2 - 1).max() < 0.03
+        assert np.abs(mat.albedo - truth.albedo).max() < 0.01
+    # anchors at rows and columns 0 and 2 of the 4 × 3 texels: 4, and 8 followers
+    assert 0 < followed[2] <= 8 and followed[1] == 0
+
+
 def test_pool_eta_gives_the_material_one_eta(capture, tmp_path, capsys):
     """--pool-eta: one η for the sample (one material), the η of the texels' misfits
     together, which for an in-model capture is the true η; the default is each texel's

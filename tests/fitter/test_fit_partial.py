@@ -10,7 +10,8 @@ import pytest
 from fitter.diffuse import masked_quantile
 from fitter.eta_search import conservative_eta
 from fitter.prior import noise_misfit
-from fitter.partial import PartialNDFFit, refit
+from fitter.partial import PartialNDFFit
+from fitter.refit import refit
 from fitter.samples import extract_samples, reference_samples
 from fitter.splat import Splat, disk_stencil, fill_on_disk, push_pull
 from microfacet.analytic import make_ndf

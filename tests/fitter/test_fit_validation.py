@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fitter.partial import PartialNDFFit, refit
+from fitter.partial import PartialNDFFit
+from fitter.refit import refit
 from fitter.samples import extract_samples
 from fitter.validation import sample_folds
 from microfacet.analytic import make_ndf

@@ -1,0 +1,101 @@
+"""fitter.anchors: the partial fit's rounds at anchor texels, one round from them
+elsewhere (docs/fitting.md, "Anchor texels"), against the full fit and the truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fitter.anchors import anchor_texels
+from fitter.partial import PartialNDFFit
+from fitter.samples import reference_samples
+from microfacet.analytic import make_ndf
+from microfacet.grid import DEFAULT_GRID as GRID
+from microfacet.material import Material
+from microfacet.reference import test_manifest
+
+SIZE = 16
+
+
+def _mosaic(patch: int):
+    """A paper-like broad GGX (η 1.3) and a glossy anisotropic one (η 2.2) in squares of
+    ``patch`` texels at random, each at its own angle, under an albedo texture that varies
+    from texel to texel; patch ≥ SIZE: the glossy one everywhere, turning smoothly."""
+    rng = np.random.default_rng(3)
+    tables = np.stack([GRID.tabulate(make_ndf("ggx", 0.6, 0.6)), GRID.tabulate(make_ndf("ggx", 0.1, 0.3))])
+    cells = -(-SIZE // patch)
+    kind = np.kron(rng.integers(0, 2, (cells, cells)), np.ones((patch, patch), int))[:SIZE, :SIZE]
+    if patch >= SIZE:
+        kind[:] = 1
+    y, x = np.mgrid[:SIZE, :SIZE]
+    rotation = np.where(kind == 1, 0.05 * (x + y), 0.0)
+    ks = np.where(kind[..., None] == 1, 0.3, 0.05) * np.array([1.0, 0.9, 0.8])
+    mat = Material(grid=GRID, ndf=tables, ndf_index=kind, rotation=rotation, ks=ks.astype(np.float32),
+                   eta=np.where(kind == 1, 2.2, 1.3), albedo=rng.uniform(0.1, 0.6, (SIZE, SIZE, 3)).astype(np.float32),
+                   provenance={"source": "test mosaic"})
+    return mat, reference_samples(test_manifest(texels=(SIZE, SIZE), lights=(20, 20), image_size=(32, 32)), mat)
+
+
+def _errors(fit, mat):
+    """Per texel: |a_d − truth| (mean over RGB), |k_s − truth| / truth, |log η/η_true|."""
+    n = SIZE * SIZE
+    return (np.abs(fit.albedo_ - mat.albedo.reshape(n, 3)).mean(1),
+            np.abs(fit.ks_ / mat.ks.reshape(n, 3) - 1).mean(1),
+            np.abs(np.log(fit.eta_ / mat.eta.ravel())))
+
+
+def _fits(patch):
+    mat, s = _mosaic(patch)
+    full = PartialNDFFit(lobes="auto").fit(s)
+    anchored = PartialNDFFit(lobes="auto", anchor_stride=4).fit(s)
+    return mat, full, anchored
+
+
+def test_anchors_are_the_grid_and_followers_take_their_cell():
+    rows, cols = np.divmod(np.arange(5 * 9), 9)
+    a, f, near = anchor_texels(rows, cols, 4)
+    assert set(zip(rows[a], cols[a])) == {(r, c) for r in (0, 4) for c in (0, 4, 8)}
+    assert np.array_equal(np.sort(np.concatenate([a, f])), np.arange(45))
+    assert np.array_equal(rows[a][near], rows[f] // 4 * 4)
+    assert np.array_equal(cols[a][near], cols[f] // 4 * 4)
+    # a chunk of rows none of which is an anchor row: the nearest anchor row is not in it,
+    # so every texel is fitted in full
+    a, f, _ = anchor_texels(rows[9:27], cols[9:27], 4)
+    assert a.size == 18 and f.size == 0
+
+
+@pytest.fixture(scope="module")
+def smooth():
+    return _fits(SIZE)
+
+
+def test_followers_of_one_material_fit_as_the_full_fit(smooth):
+    mat, full, anchored = smooth
+    followers = ~anchor_mask()
+    assert anchored.followed_[followers].mean() > 0.9
+    assert not anchored.followed_[~followers].any()
+    # a follower takes its anchor's η, so its error is its anchor's (η and k_s, which
+    # trades with F̂, a few per cent here), not its own
+    for e_full, e_anchored in zip(_errors(full, mat), _errors(anchored, mat)):
+        assert np.median(e_anchored) <= 1.5 * np.median(e_full) + 0.01
+        assert np.quantile(e_anchored, 0.95) <= 1.5 * np.quantile(e_full, 0.95) + 0.02
+    d = np.linalg.norm((anchored.tables_ - full.tables_).reshape(SIZE * SIZE, -1), axis=1)
+    assert np.median(d / np.linalg.norm(full.tables_.reshape(SIZE * SIZE, -1), axis=1)) < 1e-2
+
+
+def test_texels_unlike_their_anchor_are_fitted_in_full():
+    """A mosaic finer than the anchors' grid: followers of the other material do not keep
+    their anchor's η and a_d (the guard of FOLLOW_MISFIT), so the errors stay the full fit's."""
+    mat, full, anchored = _fits(2)
+    kind = mat.ndf_index.ravel()
+    rows, cols = np.divmod(np.arange(SIZE * SIZE), SIZE)
+    alien = kind != kind[(rows // 4 * 4) * SIZE + cols // 4 * 4]
+    assert alien.sum() > 30
+    assert anchored.followed_[alien].mean() < 0.2
+    assert anchored.followed_[~alien & ~anchor_mask()].mean() > 0.6
+    for e_full, e_anchored in zip(_errors(full, mat), _errors(anchored, mat)):
+        assert np.quantile(e_anchored, 0.9) <= 1.5 * np.quantile(e_full, 0.9) + 0.01
+
+
+def anchor_mask():
+    rows, cols = np.divmod(np.arange(SIZE * SIZE), SIZE)
+    return (rows % 4 == 0) & (cols % 4 == 0)
