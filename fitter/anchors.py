@@ -48,9 +48,10 @@ def fit_anchored(fit, s: TexelSamples, index, texel: dict):
     fit._store(index[anchors], sa, ca, rounds[-1])
     changes = [r.changes for r in rounds]
     leads = ca.ok & (fit.anchor_pooled_eta | ~eta_at_bound(fit.eta_[index[anchors]]))
-    own = followers[~leads[near]]
-    if leads.any():
-        led, near = followers[leads[near]], near[leads[near]]
+    follow = leads[near]
+    own = followers[~follow]
+    if follow.any():
+        led, near = followers[follow], near[follow]
         sf = s.subset(led)
         cf = fit._prepare(sf, None)
         low = percentile_diffuse(ca.rho, ca.valid, fit.diffuse_percentile)

@@ -99,3 +99,19 @@ def test_texels_unlike_their_anchor_are_fitted_in_full():
 def anchor_mask():
     rows, cols = np.divmod(np.arange(SIZE * SIZE), SIZE)
     return (rows % 4 == 0) & (cols % 4 == 0)
+
+
+def test_an_anchor_whose_eta_ran_to_the_end_of_its_range_leads_only_a_pooled_fit(monkeypatch):
+    """Where each texel keeps its own η, an anchor at an end of the η range (flag
+    eta_at_bound, here every one) leads no follower: they are all fitted in full; where η
+    is pooled afterwards (``anchor_pooled_eta``) its η is a sample of the material's, and
+    it leads."""
+    import fitter.anchors as anchors
+    mat, s = _mosaic(SIZE)
+    monkeypatch.setattr(anchors, "eta_at_bound", lambda eta: np.ones(len(eta), bool))
+    own = PartialNDFFit(lobes="auto", anchor_stride=4).fit(s)
+    pooled = PartialNDFFit(lobes="auto", anchor_stride=4, anchor_pooled_eta=True).fit(s)
+    assert not own.followed_.any() and own.ok_.all()
+    assert pooled.followed_[~anchor_mask()].mean() > 0.9
+    for e in _errors(own, mat):
+        assert np.median(e) < 0.05
