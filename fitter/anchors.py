@@ -51,18 +51,9 @@ def fit_anchored(fit, s: TexelSamples, index, texel: dict):
     follow = leads[near]
     own = followers[~follow]
     if follow.any():
-        led, near = followers[follow], near[follow]
-        sf = s.subset(led)
-        cf = fit._prepare(sf, None)
-        low = percentile_diffuse(ca.rho, ca.valid, fit.diffuse_percentile)
-        last = fit._round(cf, follower_start(sf, cf, rounds[-1], low, near, fit.diffuse_percentile,
-                                             fit.diffuse_start == "ggx"))
-        fit._store(index[led], sf, cf, last)
-        changes.append(last.changes)
-        ratio = last.lobe.residual / np.maximum(rounds[-1].lobe.residual[near], 1e-300)
-        alien = ~((ratio <= FOLLOW_MISFIT) & (ratio >= 1.0 / FOLLOW_MISFIT)) & cf.ok
-        fit.followed_[index[led]] = ~alien & cf.ok
-        own = np.sort(np.concatenate([own, led[alien]]))
+        last, alien = _follow(fit, s, index, followers[follow], near[follow], ca, rounds[-1])
+        changes.append(last)
+        own = np.sort(np.concatenate([own, followers[follow][alien]]))
     if own.size:
         so = s.subset(own)
         co = fit._prepare(so, None)
@@ -71,6 +62,23 @@ def fit_anchored(fit, s: TexelSamples, index, texel: dict):
         changes += [r.changes for r in again]
     fit.phase_histories_.append(changes)
     return np.concatenate(changes)
+
+
+def _follow(fit, s: TexelSamples, index, led, near, ca: ChunkInputs, anchor: Round):
+    """The round of the followers ``led`` of ``s`` (their anchors ``near``) from the anchors'
+    last round ``anchor`` (their inputs ``ca``), stored; its changes and the followers
+    unlike their anchor (FOLLOW_MISFIT). Its own function so that the followers' inputs
+    are freed before the texels fitted in full are prepared."""
+    sf = s.subset(led)
+    cf = fit._prepare(sf, None)
+    low = percentile_diffuse(ca.rho, ca.valid, fit.diffuse_percentile)
+    last = fit._round(cf, follower_start(sf, cf, anchor, low, near, fit.diffuse_percentile,
+                                         fit.diffuse_start == "ggx"))
+    fit._store(index[led], sf, cf, last)
+    ratio = last.lobe.residual / np.maximum(anchor.lobe.residual[near], 1e-300)
+    alien = ~((ratio <= FOLLOW_MISFIT) & (ratio >= 1.0 / FOLLOW_MISFIT)) & cf.ok
+    fit.followed_[index[led]] = ~alien & cf.ok
+    return last.changes, alien
 
 
 def anchor_texels(rows, cols, stride: int):
