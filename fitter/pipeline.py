@@ -51,13 +51,13 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import Material
 from microfacet.streaming import read_rows, release
 
+from .anchors import ANCHOR_STRIDE
 from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 (fit_material's errors)
 from .eta_pool import ETA_POOLING, pool_estimates, pool_over_materials
 from .fit_output import dense_material, dictionary_material, output_atoms, texel_maps
-from .anchors import ANCHOR_STRIDE
 from .partial import PartialNDFFit
-from .refit import refit
 from .quality import flag_counts
+from .refit import refit
 from .sample_cache import cached_samples, write_sample_cache
 from .samples import summarize_exclusions
 
