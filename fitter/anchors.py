@@ -8,12 +8,9 @@ divisible by s (the anchors) are fitted as before; every other texel (a follower
 its nearest anchor's η, lobe count, held-albedo choice, tables (for σ) and prior (the
 warm start), and runs the last round only: the σ/D iteration at that η until its own
 tables settle. Its samples still decide its own table, k_s, a_d and held-out choice;
-with several cameras, its own joint fit still gives η where it determines η. The refit
-(:func:`refit_anchored`) shares less: only the lobe count and the prior.
+with several cameras, its own joint fit still gives η where it determines η.
 """
 from __future__ import annotations
-
-from dataclasses import replace
 
 import numpy as np
 
@@ -30,21 +27,6 @@ ANCHOR_STRIDE = 4
 #: pattern finer than the anchors' grid, or an edge) and it is fitted in full. Texels of
 #: one material fall within a factor of 0.65-1.13 of their anchor's (docs/fitting.md).
 FOLLOW_MISFIT = 2.0
-
-
-def anchored(fit, s: TexelSamples, index, base_tables, texel: dict):
-    """The chunk ``s`` (its texels ``index`` in ``fit``'s arrays) fitted with anchors, as
-    :meth:`fitter.partial.PartialNDFFit._fit_chunk` would fit it (``base_tables``,
-    ``texel``: its completed tables and per-texel options): the partial fit
-    (:func:`fit_anchored`) or the refit at held η (:func:`refit_anchored`); the tables'
-    changes, or None where anchors do not apply (then the chunk is fitted in full)."""
-    if fit.anchor_stride == 1:
-        return None
-    if base_tables is None and texel["eta"] is None and texel["held_albedo"] is None:
-        return fit_anchored(fit, s, index, texel)
-    if base_tables is not None and texel["eta"] is not None:
-        return refit_anchored(fit, s, index, np.asarray(base_tables), texel)
-    return None
 
 
 def fit_anchored(fit, s: TexelSamples, index, texel: dict):
@@ -98,45 +80,6 @@ def _follow(fit, s: TexelSamples, index, led, near, ca: ChunkInputs, anchor: Rou
     fit.followed_[index[led]] = ~alien & cf.ok
     return last.changes, alien
 
-
-
-def refit_anchored(fit, s: TexelSamples, index, base, texel: dict):
-    """The refit (:func:`fitter.refit.refit`) of the chunk ``s`` with anchors: each texel
-    keeps its own held η, a_d and completed table ``base`` (σ's start); a follower takes
-    only its anchor's lobe count and prior, so that it fits one prior per iteration
-    instead of both, and keeps them where its misfit matches (FOLLOW_MISFIT), else is
-    refitted in full. None where the chunk has no followers or the prior has no count
-    to choose."""
-    anchors, followers, near = anchor_texels(s.rows, s.cols, fit.anchor_stride)
-    if followers.size == 0 or fit.lobes != "auto":
-        return None
-
-    def part(sel):
-        t = {k: None if v is None else v[sel] for k, v in texel.items()}
-        ss = s.subset(sel)
-        return ss, fit._prepare(ss, base[sel], t["eta"], t["joint_texels"]), t
-
-    sa, ca, ta = part(anchors)
-    rounds = fit._rounds(sa, ca, ta)
-    fit._store(index[anchors], sa, ca, rounds[-1])
-    anchor = rounds[-1]
-    sf, cf, tf = part(followers)
-    start = replace(fit._first_start(sf, cf, tf), counts=anchor.lobe.counts[near], lobe=anchor.lobe.subset(near))
-    last = fit._round(cf, start)
-    fit._store(index[followers], sf, cf, last)
-    ratio = last.lobe.residual / np.maximum(anchor.lobe.residual[near], 1e-300)
-    alien = ~((ratio <= FOLLOW_MISFIT) & (ratio >= 1.0 / FOLLOW_MISFIT) & ca.ok[near]) & cf.ok
-    fit.followed_[index[followers]] = ~alien & cf.ok
-    changes = [r.changes for r in rounds] + [last.changes]
-    del sf, cf, last
-    if alien.any():
-        own = followers[alien]
-        so, co, to = part(own)
-        again = fit._rounds(so, co, to)
-        fit._store(index[own], so, co, again[-1])
-        changes += [r.changes for r in again]
-    fit.phase_histories_.append(changes)
-    return np.concatenate(changes)
 
 def anchor_texels(rows, cols, stride: int):
     """Anchors and followers of a chunk's texels at (``rows``, ``cols``) (N,): indices

@@ -39,7 +39,7 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from . import lobe_kernels
-from .anchors import anchored
+from .anchors import fit_anchored
 from .chunk_state import ChunkInputs, Round, Start, per_texel_options
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
@@ -106,7 +106,7 @@ class PartialNDFFit:
         Step 8: texels whose lobe predicts their held-out samples better take it.
     anchor_stride, anchor_pooled_eta : int, bool
         > 1: the rounds in full only where row and column are multiples of it, one round
-        from there elsewhere (:func:`fitter.anchors.anchored`); 1: every texel in full.
+        from there elsewhere (:func:`fitter.anchors.fit_anchored`); 1: every texel in full.
         ``anchor_pooled_eta``: η is pooled afterwards, so anchors lead whatever their η.
     progress : bool
         Show a progress bar over the chunks.
@@ -234,7 +234,8 @@ class PartialNDFFit:
         search wander into wrong (η, lobe) basins. ``texel``: the chunk's per-texel
         options (:func:`fitter.chunk_state.per_texel_options`)."""
         fixed_eta = texel["eta"]
-        changes = anchored(self, s, np.arange(sel.start, sel.stop), base_tables, texel)
+        changes = (fit_anchored(self, s, np.arange(sel.start, sel.stop), texel) if self.anchor_stride > 1
+                   and fixed_eta is None and base_tables is None and texel["held_albedo"] is None else None)
         if changes is not None:
             return changes
         c = self._prepare(s, base_tables, fixed_eta, texel["joint_texels"])

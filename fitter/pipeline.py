@@ -302,8 +302,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
     anchor_stride : int
         The partial fit's rounds in full only at texels whose row and column are
         multiples of this; the others start from their anchor's state and keep it where
-        their misfit matches; in the refit they take their anchor's lobe count
-        (:mod:`fitter.anchors`); 1: every texel in full.
+        their misfit matches (:mod:`fitter.anchors`); 1: every texel in full.
     synthesis : bool
         Complete the NDFs by synthesis (docs/method.md §6) and refit.
     strict : bool
@@ -402,8 +401,7 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
         synthesized = np.asarray(result.synthesized, bool).reshape(n, *grid.shape)
         confidence = result.confidence
         stats["synthesis"] = result.stats
-        res = run("refit", _tables_file(result.tables, work / "synthesis" / "tables.npy", n, grid),
-                  anchor_stride=options["anchor_stride"])
+        res = run("refit", _tables_file(result.tables, work / "synthesis" / "tables.npy", n, grid))
         stages += ["synthesis", "refit"]
     elif pooled:
         res = run("pooled")

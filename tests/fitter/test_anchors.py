@@ -115,20 +115,3 @@ def test_an_anchor_whose_eta_ran_to_the_end_of_its_range_leads_only_a_pooled_fit
     assert pooled.followed_[~anchor_mask()].mean() > 0.9
     for e in _errors(own, mat):
         assert np.median(e) < 0.05
-
-
-def test_the_refit_takes_its_anchors_lobe_counts_where_they_fit(smooth):
-    """The refit with anchors: every texel keeps its own held η and completed table, a
-    follower takes its anchor's lobe count and prior where its misfit matches; the
-    result is the full refit's against the truth."""
-    from fitter.refit import refit
-    mat, _, partial = smooth
-    _, s = _mosaic(SIZE)
-    kw = dict(eta=partial.eta_, joint_texels=partial.eta_determined_, lobes="auto",
-              held_albedo=np.where(partial.albedo_held_[:, None], partial.albedo_, np.nan))
-    full = refit(s, partial.tables_, **kw)
-    anchored = refit(s, partial.tables_, anchor_stride=4, **kw)
-    assert anchored.followed_[~anchor_mask()].mean() > 0.9 and not full.followed_.any()
-    np.testing.assert_array_equal(anchored.eta_, full.eta_)          # held
-    for e_full, e_anchored in zip(_errors(full, mat), _errors(anchored, mat)):
-        assert np.median(e_anchored) <= 1.2 * np.median(e_full) + 2e-3
