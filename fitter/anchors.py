@@ -119,11 +119,10 @@ def follower_start(s: TexelSamples, c: ChunkInputs, anchor: Round, anchor_low, n
     at_anchor = anchor_low[near]
     ratio = np.where(at_anchor > 0, own / np.maximum(at_anchor, 1e-300), 1.0)
     scaled = np.where(at_anchor > 0, anchor.diffuse[near] * ratio, own)
-    single = (st.counts[near] == 1) if st.counts is not None else np.full(len(near), anchor.lobe.beta.shape[1] == 1)
-    diffuse, ggx = initial_diffuse(s, c.rho, c.valid, single, np.full(scaled.shape, np.nan), scaled,
-                                   use_ggx=use_ggx, fitted=c.joint)        # held texels are single
-    counts = None if st.counts is None else st.counts[near]
     lobe = anchor.lobe.subset(near)
-    return Start(measured_eta(c, st.eta[near]), counts, ggx, hold, diffuse, anchor.tables[near], lobe,
-                 anchor.tables[near])
+    diffuse, ggx = initial_diffuse(s, c.rho, c.valid, lobe.lobe_counts() == 1, np.full(scaled.shape, np.nan),
+                                   scaled, use_ggx=use_ggx, fitted=c.joint)        # held texels are single
+    counts = None if st.counts is None else st.counts[near]
+    tables = anchor.tables[near]
+    return Start(measured_eta(c, st.eta[near]), counts, ggx, hold, diffuse, tables, lobe, tables)
 

@@ -304,7 +304,7 @@ class PartialNDFFit:
         if first:
             counts = r.lobe.counts
             if self.diffuse == "prior":
-                single = counts == 1 if counts is not None else np.full(c.ok.size, r.lobe.beta.shape[1] == 1)
+                single = r.lobe.lobe_counts() == 1
                 if counts is not None:
                     diffuse, ggx = initial_diffuse(s, c.rho, c.valid, single, ggx, diffuse,
                                                    use_ggx=self.diffuse_start == "ggx", fitted=c.joint)
@@ -378,7 +378,7 @@ class PartialNDFFit:
         self.albedo_held_[sel] = r.start.hold & (model != JOINT)
         self.ok_[sel] = ok
         self.lobe_[sel] = r.lobe.beta
-        self.lobe_count_[sel] = r.lobe.counts if r.lobe.counts is not None else np.full(n, r.lobe.beta.shape[1])
+        self.lobe_count_[sel] = r.lobe.lobe_counts()
         self.residual_[sel] = np.where(ok, relative_residual(
             c.rho, c.valid, c.cos_i, fres, c.splat.gather(tables), r.sigma, diffuse, ks), np.inf)
         if self.eta_misfit:

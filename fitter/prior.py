@@ -78,6 +78,10 @@ class LobeFit:
     counts: np.ndarray | None = None   # (N,) lobes in use per texel (lobes="auto")
     pair: np.ndarray | None = None     # (N, 2, 6) the two-lobe fit, to warm-start the next one
 
+    def lobe_counts(self) -> np.ndarray:
+        """Lobes in use per texel (N,): ``counts`` where chosen (lobes="auto"), else K."""
+        return self.counts if self.counts is not None else np.full(len(self.beta), self.beta.shape[1])
+
     def subset(self, sel) -> "LobeFit":
         """The fits of texels ``sel`` (indices)."""
         def take(a):
