@@ -15,8 +15,9 @@ from __future__ import annotations
 import numpy as np
 
 from .chunk_state import ChunkInputs, Round, Start
-from .diffuse import initial_diffuse, percentile_diffuse
+from .diffuse import BROAD_LOBE, initial_diffuse, percentile_diffuse
 from .joint_lobe import measured_eta
+from .prior import LobeFit, lobe_axes
 from .quality import eta_at_bound
 from .samples import TexelSamples
 
@@ -120,9 +121,24 @@ def follower_start(s: TexelSamples, c: ChunkInputs, anchor: Round, anchor_low, n
     ratio = np.where(at_anchor > 0, own / np.maximum(at_anchor, 1e-300), 1.0)
     scaled = np.where(at_anchor > 0, anchor.diffuse[near] * ratio, own)
     lobe = anchor.lobe.subset(near)
+    eta = measured_eta(c, st.eta[near])
     diffuse, ggx = initial_diffuse(s, c.rho, c.valid, lobe.lobe_counts() == 1, np.full(scaled.shape, np.nan),
-                                   scaled, use_ggx=use_ggx, fitted=c.joint)        # held texels are single
+                                   scaled, use_ggx=use_ggx, fitted=c.joint,        # held texels are single
+                                   ggx_start=ggx_start(lobe, eta))
     counts = None if st.counts is None else st.counts[near]
     tables = anchor.tables[near]
-    return Start(measured_eta(c, st.eta[near]), counts, ggx, hold, diffuse, tables, lobe, tables)
+    return Start(eta, counts, ggx, hold, diffuse, tables, lobe, tables)
+
+
+def ggx_start(lobe: LobeFit, eta):
+    """θ (N, 4) of :class:`fitter.baselines.AnisotropicGGX` at the first of ``lobe``'s lobes
+    in GGX form (:func:`fitter.prior.lobe_axes`) and ``eta`` (N,): where that lobe is the
+    anchor's converged single lobe, a start for a follower's GGX fit close to its own, so
+    that its Levenberg–Marquardt needs no grid search (40 % of that fit's time). NaN
+    (the grid search) where the lobe is broader than BROAD_LOBE: there the GGX fit's
+    split of lobe and a_d is flat, its start decides it, and a start from the anchor's
+    lobe cost paper seen by one camera 0.1 dB in its novel views (docs/benchmarks.md)."""
+    au, av, psi = lobe_axes(lobe.beta[:, 0])
+    theta = np.column_stack([np.log(au), np.log(av), psi, np.log(np.maximum(eta - 1.0, 1e-6))])
+    return np.where((np.sqrt(au * av) > BROAD_LOBE)[:, None], np.nan, theta)
 

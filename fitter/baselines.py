@@ -165,7 +165,9 @@ class AnalyticBaseline:
         if q <= k:
             return None
         y = np.where(w2 > 0, np.sqrt(w2) * rho.mean(-1), -np.inf)
-        top = np.argsort(-y, axis=0)[: k // 2]                          # (k/2, N)
+        # the k/2 brightest, brightest first: a partition, then a sort of those only
+        part = np.argpartition(-y, k // 2 - 1, axis=0)[: k // 2]
+        top = np.take_along_axis(part, np.argsort(-np.take_along_axis(y, part, 0), axis=0), 0)   # (k/2, N)
         spread = np.linspace(0, q - 1, k - k // 2).astype(int)
         return np.concatenate([top, np.broadcast_to(spread[:, None], (len(spread), y.shape[1]))])
 
@@ -365,20 +367,27 @@ class AnisotropicWard(AnalyticBaseline):
 class AnisotropicGGX(AnalyticBaseline):
     """Our microfacet model (docs/method.md §2) with an anisotropic GGX NDF turned by ψ and a
     Fresnel index η: fitted in GGX_ETA_RANGE, or held at ``eta`` (a float or one per
-    texel, in ops.ETA_FIT_RANGE) where the caller knows it."""
+    texel, in ops.ETA_FIT_RANGE) where the caller knows it. ``start`` (N, 4): θ =
+    (log α_u, log α_v, ψ, log(η − 1)) to start Levenberg–Marquardt from, per texel,
+    where a neighbour's fit of the same material gives one (:mod:`fitter.anchors`);
+    rows of NaN (or None: every texel) start from the grid search."""
 
     name = "ggx_aniso"
     theta_names = ("log_alpha_u", "log_alpha_v", "angle", "log_eta_minus_1")
 
     def __init__(self, max_iter: int = 30, chunk: int = 1024, grid_samples: int = 64,
-                 lm_samples: int = 256, tol: float = 1e-6, eta=None):
+                 lm_samples: int = 256, tol: float = 1e-6, eta=None, start=None):
         super().__init__(max_iter, chunk, grid_samples, lm_samples, tol)
         self.eta = eta
+        self.start = start
 
     def fit(self, samples) -> "AnisotropicGGX":
         n = np.asarray(samples.wi).shape[1]
         self._held = None if self.eta is None else np.clip(np.log(np.broadcast_to(
             np.asarray(self.eta, np.float64), (n,)) - 1.0), _HELD_LO, _HELD_HI)
+        self._start = np.full((n, 4), np.nan) if self.start is None else np.array(self.start, np.float64)
+        if self._start.shape != (n, 4):
+            raise ValueError(f"start must be (N, 4) = ({n}, 4), not {self._start.shape}")
         return super().fit(samples)
 
     def _grid(self):
@@ -408,10 +417,16 @@ class AnisotropicGGX(AnalyticBaseline):
     def _fit_chunk(self, wi, wo, rho, w2, texels=slice(None)):
         """:meth:`AnalyticBaseline._fit_chunk` compiled, one texel at a time
         (:func:`fitter.baseline_kernels.ggx_grid_search`, :func:`~fitter.baseline_kernels.ggx_levenberg_marquardt`)."""
-        cands = self._grid()
-        p = self._decode(cands)
-        gwi, gwo, grho, gw2 = _per_sample(*self._take(wi, wo, rho, w2, self.grid_samples))
-        theta = cands[kernels.ggx_grid_search(gwi, gwo, grho, gw2, p["alpha_u"], p["alpha_v"], p["angle"], p["eta"])]
+        theta = self._start[texels].copy()
+        cold = np.isnan(theta).any(1)                      # each texel's search is its own
+        if cold.any():
+            cold = slice(None) if cold.all() else np.flatnonzero(cold)     # no copies for all
+            cands = self._grid()
+            p = self._decode(cands)
+            gwi, gwo, grho, gw2 = _per_sample(*self._take(wi[:, cold], _texels(wo, cold), rho[:, cold],
+                                                          w2[:, cold], self.grid_samples))
+            theta[cold] = cands[kernels.ggx_grid_search(gwi, gwo, grho, gw2, p["alpha_u"], p["alpha_v"],
+                                                        p["angle"], p["eta"])]
         lo, hi = self._bounds(texels, wi.shape[1])
         theta = np.clip(theta, lo, hi)      # a held η from the start
         return kernels.ggx_levenberg_marquardt(*_per_sample(*self._take(wi, wo, rho, w2, self.lm_samples)),

@@ -45,23 +45,25 @@ def percentile_diffuse(rho, valid, percentile: float):
     return np.stack([masked_quantile(rho[..., k], valid, percentile / 100) for k in range(3)], -1)
 
 
-def ggx_diffuse(samples: TexelSamples, albedo=None):
+def ggx_diffuse(samples: TexelSamples, albedo=None, start=None):
     """a_d/π (N, 3) of a per-texel anisotropic GGX fit (:class:`fitter.baselines.AnisotropicGGX`),
     whose rigid lobe separates a broad lobe from the diffuse part where the fixed point
     of :func:`prior_diffuse` moves a_d only slowly (from a percentile start, k_s of an
     α = 0.7 GGX was 27 % off after the iterations; see also :func:`hold_broad`).
-    ``albedo`` (N, 3): that fit's where it was made already, NaN where not (fitted here)."""
+    ``albedo`` (N, 3): that fit's where it was made already, NaN where not (fitted here);
+    ``start`` (N, 4): the fit's θ to start from (AnisotropicGGX's ``start``), or None."""
     albedo = np.full((samples.n_texels, 3), np.nan) if albedo is None else np.array(albedo, np.float64)
     todo = np.flatnonzero(np.isnan(albedo).any(-1))
     if todo.size:
-        albedo[todo] = AnisotropicGGX().fit(samples if todo.size == samples.n_texels
-                                            else samples.subset(todo)).params_["albedo"]
+        every = todo.size == samples.n_texels
+        albedo[todo] = AnisotropicGGX(start=None if start is None else np.asarray(start)[todo]).fit(
+            samples if every else samples.subset(todo)).params_["albedo"]
     return np.maximum(np.nan_to_num(albedo / np.pi), 0.0)
 
 
 def initial_diffuse(samples: TexelSamples, rho, valid, single, ggx, current=None,
                     percentile: float = 5.0, use_ggx: bool = True, fitted: AnisotropicGGX | None = None,
-                    fitted_texels=None):
+                    fitted_texels=None, ggx_start=None):
     """a_d/π to start from (N, 3), and the GGX albedo ``ggx`` (N, 3; NaN where not fitted)
     with the ``single`` texels' filled in. For texels whose prior is a ``single`` lobe,
     with ``use_ggx`` (``diffuse_start`` "ggx"): the albedo of a per-texel anisotropic GGX
@@ -73,7 +75,8 @@ def initial_diffuse(samples: TexelSamples, rho, valid, single, ggx, current=None
     chunk's joint fit, :mod:`fitter.joint_lobe`; each texel's fit is its own, so it is
     the ``single`` texels' fit too), taken for the texels ``fitted_texels`` (N,) bool
     (None: every texel); the others get a fit of their own, so that no texel's start
-    depends on which texels share its chunk."""
+    depends on which texels share its chunk. ``ggx_start`` (N, 4): θ for the GGX fits
+    to start from (:func:`ggx_diffuse`), or None (the grid search)."""
     if current is None:
         current = percentile_diffuse(rho, valid, percentile)
     d = np.maximum(np.nan_to_num(current), 0.0)
@@ -84,7 +87,8 @@ def initial_diffuse(samples: TexelSamples, rho, valid, single, ggx, current=None
         if fitted is not None:
             take = np.ones(len(sel), bool) if fitted_texels is None else np.asarray(fitted_texels, bool)[sel]
             made = np.where(take[:, None], fitted.params_["albedo"][sel], np.nan)
-        d[single] = ggx[single] = ggx_diffuse(samples.subset(sel), made)
+        d[single] = ggx[single] = ggx_diffuse(samples.subset(sel), made,
+                                              None if ggx_start is None else np.asarray(ggx_start)[sel])
     return d, ggx
 
 

@@ -149,6 +149,19 @@ def lobe_width(beta) -> np.ndarray:
     return np.sqrt(np.maximum(y0, 0.0) / np.sqrt(np.maximum(np.linalg.det(a), 1e-300)))
 
 
+def lobe_axes(beta):
+    """The GGX form of lobes β (N, 6) made proper by :func:`_positive_lobe`: widths
+    α_u ≥ α_v and the angle ψ ∈ [0, π) of the α_u axis (N,) each, as
+    :class:`fitter.baselines.AnisotropicGGX` parametrises its lobe. y₀A' = V diag(λ) Vᵀ
+    with A' = diag(1/α²) in the lobe's axes, so α_k = √(y₀ / λ_k); slopes are −h_xy/h_z,
+    whose sign a quadratic form does not see."""
+    a = _quadratic_form(beta)
+    y0 = np.maximum(beta[:, 0] - _vertex(a, beta), 1e-300)
+    lam, vec = np.linalg.eigh(a)                              # ascending: λ_0 is α_u's
+    alpha = np.sqrt(y0[:, None] / np.maximum(lam, 1e-300))
+    return alpha[:, 0], alpha[:, 1], np.arctan2(vec[:, 1, 0], vec[:, 0, 0]) % np.pi
+
+
 def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
              alpha_max: float | None = None) -> np.ndarray:
     """One lobe: weighted linear least squares of (E cos⁴)^(−½) on the slope features,

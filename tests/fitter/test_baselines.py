@@ -72,6 +72,51 @@ def test_ggx_fit_holds_a_given_eta_per_texel_in_every_chunk():
     assert b.rss_[~right].min() > 10 * b.rss_[right].max()
 
 
+def test_ggx_fit_from_a_start_needs_no_grid_search_and_finds_the_same_lobe():
+    """``AnisotropicGGX(start=θ)`` runs Levenberg–Marquardt from θ instead of the grid
+    search (an anchor's follower starts from its anchor's lobe, fitter.anchors): from a
+    start near the lobe (α 5 % off, ψ 0.1 rad, η 1.5) it reaches the grid-started fit; a
+    start in another basin (a quarter turn off) stays there, so the start is used; rows
+    of NaN search the grid."""
+    m = _manifest()
+    gt = tabulate_material("ggx", 0.12, 0.35, rotation_deg=25.0, eta=1.6, ks=(0.4, 0.3, 0.2),
+                           albedo=(0.2, 0.3, 0.1), texels=(4, 4), pattern="checker", squares=2)
+    s = reference_samples(m, gt)
+    cold = AnisotropicGGX().fit(s)
+    near = cold.theta_ + np.array([np.log(1.05), -np.log(1.05), 0.1, 0.0])
+    near[:, 3] = np.log(0.5)
+    warm = AnisotropicGGX(start=near).fit(s)
+    assert np.allclose(warm.params_["albedo"], cold.params_["albedo"], atol=1e-4)
+    assert np.allclose(warm.params_["ks"], cold.params_["ks"], rtol=1e-3)
+    assert np.degrees(_angle_diff(warm.params_["angle"], cold.params_["angle"])).max() < 0.5
+    turned = cold.theta_ + np.array([0.0, 0.0, np.pi / 2, 0.0])
+    stuck = AnisotropicGGX(start=turned, max_iter=2).fit(s)
+    assert stuck.rss_.min() > 10 * cold.rss_.max()
+    half = np.where(np.arange(len(near))[:, None] % 2 == 0, turned, np.nan)
+    mixed = AnisotropicGGX(start=half, max_iter=2).fit(s)
+    assert np.array_equal(mixed.rss_[1::2], AnisotropicGGX(max_iter=2).fit(s).rss_[1::2])
+    assert mixed.rss_[::2].min() > 10 * cold.rss_.max()
+    with pytest.raises(ValueError, match="start must be"):
+        AnisotropicGGX(start=near[:3]).fit(s)
+
+
+def test_lobe_axes_is_the_ggx_form_of_a_lobe():
+    """A lobe X·β = y₀ (1 + sᵀAs), A = R(ψ) diag(1/α_u², 1/α_v²) R(ψ)ᵀ, has the GGX axes
+    (α_u, α_v, ψ) back, α_u the wider, ψ in [0, π)."""
+    from fitter.prior import lobe_axes
+    au, av, psi, y0 = np.array([0.3, 0.2, 0.05]), np.array([0.1, 0.2, 0.04]), np.array([0.4, 2.9, 1.2]), 2.0
+    c, s = np.cos(psi), np.sin(psi)
+    a00 = c * c / au ** 2 + s * s / av ** 2
+    a11 = s * s / au ** 2 + c * c / av ** 2
+    a01 = c * s * (1 / au ** 2 - 1 / av ** 2)
+    beta = y0 * np.column_stack([np.ones(3), np.zeros(3), np.zeros(3), a00, a11, 2 * a01])
+    u, v, angle = lobe_axes(beta)
+    assert np.allclose(u, au) and np.allclose(v, av)
+    aniso = au != av
+    assert np.allclose(_angle_diff(angle[aniso], psi[aniso]), 0.0, atol=1e-9)
+    assert ((angle >= 0) & (angle < np.pi)).all()
+
+
 def _ward_samples(texels=(4, 4), seed=0):
     """Samples made from Ward's formula itself, tangent rotations spread over [0, π)."""
     m = _manifest(texels)
