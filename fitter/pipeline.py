@@ -23,7 +23,8 @@ options skips finished chunks. The work folder is removed after a successful run
 
 Parallel: ``--jobs N`` fits N chunks at once on a local Dask cluster of N single-threaded
 worker processes, and ``--scheduler ADDRESS`` sends the chunks to an existing Dask cluster
-(:mod:`fitter.engine`); the workers write the same checkpoints; memory grows with N.
+(:mod:`fitter.engine`); the workers write the same checkpoints; memory grows with N (a
+local cluster is closed before the output, whose peak its workers' heaps would add to).
 Synthesis's per-texel stage runs on the same engine (:mod:`fitter.synthesis_texels`); its
 clustering and representatives run in this process.
 
@@ -406,6 +407,9 @@ def _fit_stages(capture, out, manifest, work, grid, options, kw, strict, synthes
     elif pooled:
         res = run("pooled")
         stages += ["fit at the pooled η"]
+    # the chunks are done: a local cluster's workers go now, not after the output, whose
+    # peak memory theirs (each keeps its heap's high-water mark, fitter.heap) would add to
+    engine.close()
     maps = texel_maps(res, w, h, confidence, pooled)
     provenance = {
         "source": "fit-material fit", "capture": str(capture), "stages": stages,

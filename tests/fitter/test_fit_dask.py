@@ -7,6 +7,7 @@ import os
 
 import dask
 import numpy as np
+import psutil
 import pytest
 from dask.distributed import Client, LocalCluster
 
@@ -81,9 +82,18 @@ def test_two_local_workers_give_the_arrays_of_one_process(capture, reference, tm
     def not_here(c):
         raise AssertionError(f"chunk {c.texels} fitted in the client's process")
     monkeypatch.setattr(pipeline, "_fit_chunk", not_here)
+    workers_at_output, dense = [], pipeline.dense_material
+
+    def counting(*args, **kwargs):       # the partial material after the fit, the material last
+        workers_at_output.append(len(psutil.Process().children(recursive=True)))
+        return dense(*args, **kwargs)
+    monkeypatch.setattr(pipeline, "dense_material", counting)
     work = tmp_path / "work"
     r = fit_capture(capture, tmp_path / "m", work=work, keep_work=True, chunk=CHUNK, jobs=2, progress=False)
     assert len(list(work.glob("fit_*.npz"))) == len(list(work.glob("refit_*.npz"))) == 4
+    # the 2 workers are gone before the output, whose memory peak theirs would add to
+    # (child processes: the workers, and multiprocessing's helpers, which stay)
+    assert workers_at_output[0] - workers_at_output[-1] == 2
     _assert_same(r.material, reference.material)
     _assert_same(Material.load(tmp_path / "m"), reference.material)
     assert np.array_equal(r.partial.ndf, reference.partial.ndf)
