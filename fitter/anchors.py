@@ -131,7 +131,7 @@ def follower_start(s: TexelSamples, c: ChunkInputs, anchor: Round, anchor_low, n
 
 
 def ggx_start(lobe: LobeFit, eta):
-    """θ (N, 4) of :class:`fitter.baselines.AnisotropicGGX` at the first of ``lobe``'s lobes
+    """θ (N, 4) of :class:`fitter.ggx_baseline.AnisotropicGGX` at the first of ``lobe``'s lobes
     in GGX form (:func:`fitter.prior.lobe_axes`) and ``eta`` (N,): where that lobe is the
     anchor's converged single lobe, a start for a follower's GGX fit close to its own, so
     that its Levenberg–Marquardt needs no grid search (40 % of that fit's time). NaN

@@ -1,13 +1,14 @@
 """The baselines of a whole capture (docs/method.md §7): their registry by name, the fit
 of every texel chunk by chunk, and a fitted Ward baseline as the parameter folder the
-``ward`` BSDF renders. The models themselves are in :mod:`fitter.baselines`."""
+``ward`` BSDF renders. The models themselves are in :mod:`fitter.baselines` and :mod:`fitter.ggx_baseline`."""
 from __future__ import annotations
 
 import numpy as np
 
 from microfacet.ward_maps import WardMaps
 
-from .baselines import ALPHA_MIN, AnalyticBaseline, AnisotropicGGX, AnisotropicWard, IsotropicWard
+from .baselines import ALPHA_MIN, AnalyticBaseline, AnisotropicWard, IsotropicWard
+from .ggx_baseline import AnisotropicGGX
 
 
 def ward_maps(model: AnalyticBaseline, height: int, width: int) -> WardMaps:

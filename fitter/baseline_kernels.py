@@ -1,6 +1,6 @@
-"""Compiled kernels of :mod:`fitter.baselines`: the anisotropic GGX lobe of our model and
-the closed-form colours (a_d, k_s) of a lobe, per sample and per texel (numba, compiled
-once and cached on disk).
+"""Compiled kernels of :mod:`fitter.baselines` and :mod:`fitter.ggx_baseline`: the
+anisotropic GGX lobe of our model and the closed-form colours (a_d, k_s) of a lobe, per
+sample and per texel (numba, compiled once and cached on disk).
 
 The baselines' fit evaluates a lobe for hundreds of candidate parameters and every
 Levenberg–Marquardt step; in numpy each of the formula's steps (half vector, rotation,

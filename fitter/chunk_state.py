@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .baselines import AnisotropicGGX
+from .ggx_baseline import AnisotropicGGX
 from .prior import LobeFit
 from .sigma import SigmaLookup
 from .splat import Splat

@@ -16,7 +16,7 @@ import numpy as np
 from microfacet.ops import LUMINANCE
 
 from . import order_kernels
-from .baselines import AnisotropicGGX
+from .ggx_baseline import AnisotropicGGX
 from .prior import LobeFit, lobe_width
 from .samples import TexelSamples
 
@@ -46,7 +46,7 @@ def percentile_diffuse(rho, valid, percentile: float):
 
 
 def ggx_diffuse(samples: TexelSamples, albedo=None, start=None):
-    """a_d/π (N, 3) of a per-texel anisotropic GGX fit (:class:`fitter.baselines.AnisotropicGGX`),
+    """a_d/π (N, 3) of a per-texel anisotropic GGX fit (:class:`fitter.ggx_baseline.AnisotropicGGX`),
     whose rigid lobe separates a broad lobe from the diffuse part where the fixed point
     of :func:`prior_diffuse` moves a_d only slowly (from a percentile start, k_s of an
     α = 0.7 GGX was 27 % off after the iterations; see also :func:`hold_broad`).

@@ -2,7 +2,7 @@
 α_v, ψ and η are fitted together by bounded least squares on the image radiance of all
 the texel's samples, every camera's (docs/fitting.md, "Tabulated or parametric").
 
-It is the per-texel GGX baseline (:class:`fitter.baselines.AnisotropicGGX`: the model of
+It is the per-texel GGX baseline (:class:`fitter.ggx_baseline.AnisotropicGGX`: the model of
 docs/method.md §2 with Smith's σ of the GGX NDF), here a candidate of the held-out choice
 of :mod:`fitter.validation`: where a view the fit did not see is predicted better by these
 seven numbers than by the table, the texel renders them. Unlike the shape prior of
@@ -22,7 +22,7 @@ import numpy as np
 from microfacet import analytic, ops
 from microfacet.grid import NDFGrid, rotate_z
 
-from .baselines import GGX_ETA_RANGE, AnisotropicGGX
+from .ggx_baseline import GGX_ETA_RANGE, AnisotropicGGX
 from .samples import TexelSamples, several_cameras
 
 

@@ -152,7 +152,7 @@ def lobe_width(beta) -> np.ndarray:
 def lobe_axes(beta):
     """The GGX form of lobes β (N, 6) made proper by :func:`_positive_lobe`: widths
     α_u ≥ α_v and the angle ψ ∈ [0, π) of the α_u axis (N,) each, as
-    :class:`fitter.baselines.AnisotropicGGX` parametrises its lobe. y₀A' = V diag(λ) Vᵀ
+    :class:`fitter.ggx_baseline.AnisotropicGGX` parametrises its lobe. y₀A' = V diag(λ) Vᵀ
     with A' = diag(1/α²) in the lobe's axes, so α_k = √(y₀ / λ_k); slopes are −h_xy/h_z,
     whose sign a quadratic form does not see."""
     a = _quadratic_form(beta)

@@ -12,7 +12,7 @@ One function per stage, each writing into the output folder so it can be inspect
 2. :func:`capture_stage`: ``capture/``, simulated in closed form or with Mitsuba (:mod:`.capture`);
 3. :func:`fit_stage`: ``fit/`` (the tabulated material) and ``partial/`` (before synthesis);
 4. :func:`baselines_stage`: ``baselines/``, isotropic Ward, anisotropic Ward and anisotropic
-   GGX fitted per texel to the same samples (:mod:`fitter.baselines`);
+   GGX fitted per texel to the same samples (:mod:`fitter.baselines`, :mod:`fitter.ggx_baseline`);
 5. :func:`held_out_stage`: every method under the held-out lights, in texel space;
 6. :func:`novel_views_stage`: Mitsuba renders of a sphere and a draped cloth under an
    environment map and a point light (:mod:`.novel_views`);
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from fitter.baseline_capture import fit_baselines_to_capture, ward_maps
-from fitter.baselines import AnisotropicGGX
+from fitter.ggx_baseline import AnisotropicGGX
 from microfacet.capture import Manifest
 from microfacet.exr import write_exr
 from microfacet.material import Material

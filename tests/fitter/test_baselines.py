@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from fitter.baseline_capture import fit_baselines
-from fitter.baselines import AnisotropicGGX, AnisotropicWard, IsotropicWard, ward_lobe
+from fitter.baselines import AnisotropicWard, IsotropicWard, ward_lobe
+from fitter.ggx_baseline import AnisotropicGGX
 from microfacet.ward_maps import WardMaps
 from material_roundtrip.metrics import psnr
 from fitter.samples import reference_samples
