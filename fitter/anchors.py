@@ -30,6 +30,13 @@ ANCHOR_STRIDE = 4
 FOLLOW_MISFIT = 2.0
 
 
+def check_stride(stride) -> None:
+    """The anchors' stride is a positive integer (1: no anchors), else ValueError; checked
+    by :func:`fitter.pipeline.fit_capture` before any image is read, and by the fit."""
+    if not (isinstance(stride, (int, np.integer)) and stride >= 1):
+        raise ValueError(f"anchor_stride must be a positive integer, got {stride!r}")
+
+
 def fit_anchored(fit, s: TexelSamples, index, texel: dict):
     """Fit the chunk ``s`` (its texels ``index`` in ``fit``'s arrays, its per-texel options
     ``texel``) by :class:`~fitter.partial.PartialNDFFit` ``fit``'s rounds at its anchors and

@@ -39,7 +39,7 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from . import lobe_kernels
-from .anchors import fit_anchored
+from .anchors import check_stride, fit_anchored
 from .chunk_state import ChunkInputs, Round, Start, per_texel_options
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
@@ -169,8 +169,7 @@ class PartialNDFFit:
             raise ValueError(f"max_iter must be a positive integer, got {self.max_iter!r}")
         if self.lobes != "auto" and not (isinstance(self.lobes, (int, np.integer)) and self.lobes >= 1):
             raise ValueError(f"lobes must be a positive integer or 'auto', got {self.lobes!r}")
-        if not (isinstance(self.anchor_stride, (int, np.integer)) and self.anchor_stride >= 1):
-            raise ValueError(f"anchor_stride must be a positive integer, got {self.anchor_stride!r}")
+        check_stride(self.anchor_stride)
         if self.diffuse not in ("prior", "percentile"):
             raise ValueError(f"diffuse must be 'prior' or 'percentile', got {self.diffuse!r}")
         if self.diffuse_start not in ("ggx", "percentile"):

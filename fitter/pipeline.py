@@ -52,7 +52,7 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.material import Material
 from microfacet.streaming import read_rows, release
 
-from .anchors import ANCHOR_STRIDE
+from .anchors import ANCHOR_STRIDE, check_stride
 from .engine import ChunkEngine, SchedulerUnreachable, WorkerDied  # noqa: F401 (fit_material's errors)
 from .eta_pool import ETA_POOLING, pool_estimates, pool_over_materials
 from .fit_output import dense_material, dictionary_material, output_atoms, texel_maps
@@ -340,8 +340,7 @@ def fit_capture(capture, out, *, work=None, chunk: int = 4096, max_iter: int = 3
         jobs = cpu_count()
     if jobs < 1:
         raise ValueError(f"jobs must be ≥ 1 or −1 (one per core), got {jobs}")
-    if not (isinstance(anchor_stride, (int, np.integer)) and anchor_stride >= 1):
-        raise ValueError(f"anchor_stride must be a positive integer, got {anchor_stride!r}")
+    check_stride(anchor_stride)
     if scheduler and jobs > 1:
         raise ValueError("give either jobs > 1 (a local cluster) or a scheduler, not both")
     capture, out = Path(capture), Path(out)

@@ -7,10 +7,12 @@ import pytest
 
 from fitter.anchors import anchor_texels
 from fitter.partial import PartialNDFFit
+from fitter.pipeline import fit_capture
 from fitter.samples import reference_samples
 from microfacet.analytic import make_ndf
 from microfacet.grid import DEFAULT_GRID as GRID
 from microfacet.material import Material
+from microfacet.procedural import tabulate_material
 from microfacet.reference import test_manifest
 
 SIZE = 16
@@ -115,3 +117,15 @@ def test_an_anchor_whose_eta_ran_to_the_end_of_its_range_leads_only_a_pooled_fit
     assert pooled.followed_[~anchor_mask()].mean() > 0.9
     for e in _errors(own, mat):
         assert np.median(e) < 0.05
+
+
+@pytest.mark.parametrize("stride", [0, -2, 2.0, "4"])
+def test_a_bad_stride_is_refused_by_the_fit_and_before_the_capture_is_read(stride, tmp_path):
+    """``anchor_stride`` must be a positive integer: PartialNDFFit refuses it in ``fit``,
+    and fit_capture before it opens the capture (here a folder that does not exist)."""
+    s = reference_samples(test_manifest(texels=(2, 2), lights=(3, 3)), tabulate_material(
+        "ggx", 0.3, 0.3, rotation_deg=0.0, eta=1.5, ks=0.2, albedo=(0.4, 0.3, 0.2), texels=(2, 2)))
+    with pytest.raises(ValueError, match="anchor_stride must be a positive integer"):
+        PartialNDFFit(anchor_stride=stride).fit(s)
+    with pytest.raises(ValueError, match="anchor_stride must be a positive integer"):
+        fit_capture(tmp_path / "no capture", tmp_path / "m", anchor_stride=stride, progress=False)
