@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from microfacet.ops import ETA_FLOOR
 
+from .jit import kernel
 
-@numba.njit(cache=True, nogil=True, inline="always")
+
+
+@kernel(inline="always")
 def _smith_sigma(kx, ky, kz, c, s, au, av):
     """σ(k) = (k·n)(1 + Λ(k)) for Smith GGX with axes turned by the angle of (c, s)."""
     x, y = c * kx + s * ky, -s * kx + c * ky          # rotate_z(k, −angle)
@@ -27,7 +29,7 @@ def _smith_sigma(kx, ky, kz, c, s, au, av):
     return max(kz, 1e-9) * (1.0 + 0.5 * (-1.0 + math.sqrt(1.0 + a2_tan2)))
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _fresnel_normalised(cos_theta, eta):
     """F(cos θ; η) / F(1; η) (microfacet.ops.fresnel_normalised)."""
     eta = max(eta, ETA_FLOOR)
@@ -39,7 +41,19 @@ def _fresnel_normalised(cos_theta, eta):
     return 0.5 * a * a * (1.0 + b * b) / (f0 * f0)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@kernel
+def fresnel_at_samples(cos_d, eta):
+    """F̂(cos θ_d; η) (Q, N) at per-sample ``cos_d`` (Q, N) and per-texel ``eta`` (N,):
+    :func:`microfacet.ops.fresnel_normalised` in one pass, the same values to the bit."""
+    q, n = cos_d.shape
+    out = np.empty((q, n))
+    for j in range(q):
+        for t in range(n):
+            out[j, t] = _fresnel_normalised(cos_d[j, t], eta[t])
+    return out
+
+
+@kernel(inline="always")
 def _ggx_d(hx, hy, hz, c, s, au, av):
     """Anisotropic GGX D(h) with axes turned by the angle of (c, s)."""
     if hz <= 0.0:
@@ -51,7 +65,7 @@ def _ggx_d(hx, hy, hz, c, s, au, av):
     return 1.0 / (math.pi * au * av * (1.0 + r2) ** 2) / cz ** 4
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def ggx_lobe(wi, wo, alpha_u, alpha_v, angle, eta):
     """F̂ D_GGX / (4 σ(i) σ(o)) (Q, N) for directions ``wi`` (Q, N, 3) and ``wo`` (Q, N, 3)
     (broadcast views allowed) and per-texel parameters (N,); 0 below the horizon."""
@@ -76,7 +90,19 @@ def ggx_lobe(wi, wo, alpha_u, alpha_v, angle, eta):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
+def take_rows(a, idx):
+    """``a`` (Q, N, C) at the rows ``idx`` (K, N) of each column: (K, N, C), as
+    ``numpy.take_along_axis(a, idx[..., None], 0)`` (without its (K, N, C) index arrays)."""
+    k, n = idx.shape
+    out = np.empty((k, n, a.shape[2]))
+    for i in range(k):
+        for t in range(n):
+            out[i, t] = a[idx[i, t], t]
+    return out
+
+
+@kernel
 def solve_colours(g, rho, w2, residuals):
     """Per texel and channel, min Σ_q w² (d + k g − ρ)² over d ∈ [0, 1/π], k ≥ 0
     (:func:`fitter.baselines._solve_colours`). Returns a_d = π d (N, 3), k_s (N, 3), the
@@ -118,7 +144,7 @@ def solve_colours(g, rho, w2, residuals):
 _H_X, _H_Y, _H_IC2, _I_X, _I_Y, _I_IC2, _O_X, _O_Y, _O_IC2, _SCALE, _COS_D, _W2 = range(12)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _texel_columns(wi, wo, rho, w2, t):
     """Texel ``t``'s samples as columns (12, Q) (the rows _H_X ... _W2; _SCALE without F̂,
     0 below the horizon) and ρ (3, Q)."""
@@ -143,14 +169,14 @@ def _texel_columns(wi, wo, rho, w2, t):
     return col, rho_t
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _with_fresnel(col, eta, scale):
     """``scale`` (Q,) = F̂(i·h; η) × the column _SCALE."""
     for j in range(col.shape[1]):
         scale[j] = _fresnel_normalised(col[_COS_D, j], eta) * col[_SCALE, j]
 
 
-@numba.njit(cache=True, nogil=True, fastmath=False)
+@kernel
 def _lobe_columns(col, scale, au, av, angle, g):
     """The lobe g (Q,) of one texel's columns for α_u, α_v, ψ (F̂ in ``scale``)."""
     c, s = math.cos(angle), math.sin(angle)
@@ -166,7 +192,7 @@ def _lobe_columns(col, scale, au, av, angle, g):
         g[j] = scale[j] * k / (r2 * r2 * li * lo)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _colours(s11, s1g, sgg, s1r, sgr, d, k):
     """The 2 × 2 non-negative least squares of :func:`solve_colours` from its sums:
     d = a_d/π and k (3,) into ``d``, ``k``."""
@@ -184,7 +210,7 @@ def _colours(s11, s1g, sgg, s1r, sgr, d, k):
         k[ch] = max((sgr[ch] - d[ch] * s1g) / max(sgg, 1e-300), 0.0) if sgg > 0.0 else 0.0
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _lobe_sums(g, w2, rho_t, sgr):
     """Σ w² g, Σ w² g² and Σ w² g ρ (into ``sgr``) over one texel's samples."""
     s1g = sgg = 0.0
@@ -198,7 +224,7 @@ def _lobe_sums(g, w2, rho_t, sgr):
     return s1g, sgg
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def ggx_grid_search(wi, wo, rho, w2, alpha_u, alpha_v, angle, eta):
     """Per texel, the first of the C candidates (decoded parameters (C,) each) with the
     smallest RSS after the colour fit: (N,) candidate indices. The RSS is expanded in
@@ -231,48 +257,72 @@ def ggx_grid_search(wi, wo, rho, w2, alpha_u, alpha_v, angle, eta):
     return best
 
 
-@numba.njit(cache=True, nogil=True)
-def _ggx_residuals(theta, lo, hi, col, rho_t, g, scale, r):
+@kernel
+def _fixed_sums(col, rho_t):
+    """What no lobe parameter changes in :func:`_ggx_residuals`: Σ w², Σ w² ρ (3,) and the
+    weights w (Q,) of one texel's columns (made once per texel, not per evaluation)."""
+    w2 = col[_W2]
+    s1r = np.empty(3)
+    for ch in range(3):
+        s1r[ch] = (w2 * rho_t[ch]).sum()
+    return w2.sum(), s1r, np.sqrt(w2)
+
+
+@kernel
+def _ggx_residuals(theta, lo, hi, col, rho_t, fixed, g, scale, r):
     """Residuals w (a_d/π + k_s g − ρ) (Q × 3,) into ``r`` for θ = (log α_u, log α_v, ψ,
-    log(η − 1)), clipped to [lo, hi] and ψ taken mod π (AnisotropicGGX._decode); the RSS."""
+    log(η − 1)), clipped to [lo, hi] and ψ taken mod π (AnisotropicGGX._decode); the RSS.
+    ``fixed``: the texel's :func:`_fixed_sums`."""
     _with_fresnel(col, 1.0 + math.exp(min(max(theta[3], lo[3]), hi[3])), scale)
     _lobe_columns(col, scale, math.exp(min(max(theta[0], lo[0]), hi[0])),
                   math.exp(min(max(theta[1], lo[1]), hi[1])), theta[2] % math.pi, g)
+    s11, s1r, w = fixed
     w2 = col[_W2]
-    s1r, sgr, d, k = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    for ch in range(3):
-        s1r[ch] = (w2 * rho_t[ch]).sum()
+    sgr, d, k = np.empty(3), np.empty(3), np.empty(3)
     s1g, sgg = _lobe_sums(g, w2, rho_t, sgr)
-    _colours(w2.sum(), s1g, sgg, s1r, sgr, d, k)
+    _colours(s11, s1g, sgg, s1r, sgr, d, k)
     rss = 0.0
     q = g.shape[0]
     for ch in range(3):
         for j in range(q):
             e = d[ch] + k[ch] * g[j] - rho_t[ch, j]
             rss += w2[j] * e * e
-            r[ch * q + j] = math.sqrt(w2[j]) * e
+            r[ch * q + j] = w[j] * e
     return rss
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _normal_equations(jac, r):
-    """JᵀJ and Jᵀr of a Jacobian ``jac`` (p, M) by plain loops: BLAS would sum in an
-    order that depends on its thread count, and a chunk's fit must not depend on where
-    it runs."""
-    p, m = jac.shape
-    jtj, jtr = np.zeros((p, p)), np.zeros(p)
-    for i in range(p):
-        for k in range(m):
-            jtr[i] += jac[i, k] * r[k]
-        for j in range(i, p):
-            s = 0.0
-            for k in range(m):
-                s += jac[i, k] * jac[j, k]
-            jtj[i, j] = jtj[j, i] = s
-    return jtj, jtr
+    """JᵀJ and Jᵀr of a Jacobian ``jac`` (4, M) of the four parameters θ by plain loops:
+    BLAS would sum in an order that depends on its thread count, and a chunk's fit must
+    not depend on where it runs. Each of the 14 sums runs over the samples in order;
+    they run side by side in registers (one after another, each waited on its own
+    additions: 5 times as long)."""
+    m = jac.shape[1]
+    s00 = s01 = s02 = s03 = s11 = s12 = s13 = s22 = s23 = s33 = 0.0
+    r0 = r1 = r2 = r3 = 0.0
+    j0, j1, j2, j3 = jac[0], jac[1], jac[2], jac[3]
+    for k in range(m):
+        a, b, c, d, e = j0[k], j1[k], j2[k], j3[k], r[k]
+        r0 += a * e
+        r1 += b * e
+        r2 += c * e
+        r3 += d * e
+        s00 += a * a
+        s01 += a * b
+        s02 += a * c
+        s03 += a * d
+        s11 += b * b
+        s12 += b * c
+        s13 += b * d
+        s22 += c * c
+        s23 += c * d
+        s33 += d * d
+    jtj = np.array([[s00, s01, s02, s03], [s01, s11, s12, s13], [s02, s12, s22, s23], [s03, s13, s23, s33]])
+    return jtj, np.array([r0, r1, r2, r3])
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def ggx_levenberg_marquardt(wi, wo, rho, w2, theta0, lo, hi, max_iter, tol):
     """Levenberg–Marquardt on the variable-projected residuals of each texel from
     ``theta0`` (N, 4), as :meth:`fitter.baselines.AnalyticBaseline._levenberg_marquardt`
@@ -283,26 +333,28 @@ def ggx_levenberg_marquardt(wi, wo, rho, w2, theta0, lo, hi, max_iter, tol):
     p, m, eps = theta0.shape[1], 3 * q, 1e-4
     out = theta0.copy()
     g, scale = np.empty(q), np.empty(q)
-    r, r_new, jac = np.empty(m), np.empty(m), np.empty((p, m))
+    r, r_new, jac, th = np.empty(m), np.empty(m), np.empty((p, m)), np.empty(p)
     for t in range(n):
         col, rho_t = _texel_columns(wi, wo, rho, w2, t)
+        fixed = _fixed_sums(col, rho_t)
         theta = out[t].copy()
         lo_t, hi_t = lo[t], hi[t]
         lam = 1e-2
-        rss = _ggx_residuals(theta, lo_t, hi_t, col, rho_t, g, scale, r)
+        rss = _ggx_residuals(theta, lo_t, hi_t, col, rho_t, fixed, g, scale, r)
         for _ in range(max_iter):
             for j in range(p):
-                th = theta.copy()
+                th[:] = theta
                 th[j] += eps
-                _ggx_residuals(th, lo_t, hi_t, col, rho_t, g, scale, r_new)
-                jac[j] = (r_new - r) / eps
+                _ggx_residuals(th, lo_t, hi_t, col, rho_t, fixed, g, scale, r_new)
+                for i in range(m):
+                    jac[j, i] = (r_new[i] - r[i]) / eps
             a, jtr = _normal_equations(jac, r)
             for i in range(p):
                 a[i, i] += lam * (a[i, i] + 1e-9)
             trial = theta - np.linalg.solve(a, jtr)
             for i in range(p):
                 trial[i] = min(max(trial[i], lo_t[i]), hi_t[i])
-            rss_new = _ggx_residuals(trial, lo_t, hi_t, col, rho_t, g, scale, r_new)
+            rss_new = _ggx_residuals(trial, lo_t, hi_t, col, rho_t, fixed, g, scale, r_new)
             old = rss
             better = rss_new < old
             if better:

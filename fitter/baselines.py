@@ -151,9 +151,10 @@ class AnalyticBaseline:
         idx = cls._subset(wi, rho, w2, k)
         if idx is None:
             return wi, wo, rho, w2
-        wo = wo if wo.ndim == 2 else np.take_along_axis(wo, idx[..., None], 0)
-        return (np.take_along_axis(wi, idx[..., None], 0), wo, np.take_along_axis(rho, idx[..., None], 0),
-                np.take_along_axis(w2, idx, 0))
+        wo = wo if wo.ndim == 2 else kernels.take_rows(np.asarray(wo, np.float64), idx)
+        return (kernels.take_rows(np.asarray(wi, np.float64), idx), wo,
+                kernels.take_rows(np.asarray(rho, np.float64), idx),
+                kernels.take_rows(np.asarray(w2, np.float64)[..., None], idx)[..., 0])
 
     def _fit_chunk(self, wi, wo, rho, w2, texels=slice(None)):
         """Coarse grid search on ``grid_samples`` samples per texel, then LM on

@@ -24,7 +24,7 @@ class ChunkInputs:
     valid: np.ndarray       # (Q, N)
     cos_d: np.ndarray       # (Q, N)
     cos_i: np.ndarray       # (Q, N) n·i, the radiance weight of a sample
-    feats_t: np.ndarray     # (N, Q, 6) the prior's slope features, texel-major (fitter.prior)
+    slopes_t: np.ndarray    # (N, Q, 2) the half vectors' slopes, texel-major (fitter.prior.slopes)
     cos4_t: np.ndarray      # (N, Q) cos⁴θ_h, texel-major
     splat: Splat            # bilinear, into the NDF grid
     sigma: SigmaLookup

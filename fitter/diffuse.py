@@ -113,10 +113,9 @@ def prior_diffuse(rho, valid, spec_y, chroma, dim_fraction: float):
     or base table), not the data-interpolating table: that one would absorb any constant
     offset, so that every a_d would be a fixed point. Taking the dimmest samples keeps a
     misfit of the prior at the peak out of the estimate."""
-    spec_y = np.where(valid, spec_y, np.nan)
-    dim = valid & (spec_y <= masked_quantile(spec_y, valid, dim_fraction))
-    resid = rho - np.nan_to_num(spec_y)[..., None] * chroma[None]
-    diffuse = np.stack([masked_quantile(resid[..., k], dim, 0.5) for k in range(3)], -1)
+    diffuse = order_kernels.dim_median(np.asarray(rho, np.float64), np.asarray(valid, bool),
+                                       np.asarray(spec_y, np.float64), np.asarray(chroma, np.float64),
+                                       float(dim_fraction))   # (:func:`fitter.order_kernels.dim_median`)
     return np.maximum(np.nan_to_num(diffuse), 0.0)
 
 

@@ -15,6 +15,8 @@ import numpy as np
 
 from microfacet import ops
 
+from .baseline_kernels import fresnel_at_samples
+
 #: The η search range (F̂ is almost flat beyond 20; see ops.ETA_FIT_RANGE for the floor).
 ETA_LOW, ETA_HIGH = ops.ETA_FIT_RANGE
 #: η search: the largest η whose misfit exceeds the smallest by at most this fraction
@@ -66,7 +68,7 @@ def prior_misfits(misfit, cos_d, p, t) -> np.ndarray:
     maps E = P / F̂(cos θ_d; η) (Q, N) to the prior's misfit (N,)."""
     res = np.empty(t.shape)
     for k in range(len(t)):
-        fres = ops.fresnel_normalised(ops.NP, cos_d, 1.0 + np.exp(t[k])[None])
+        fres = fresnel_at_samples(cos_d, 1.0 + np.exp(t[k]))
         res[k] = misfit(p / fres)
     return res
 

@@ -16,59 +16,83 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from .jit import kernel
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _lobes_at(f, beta, t):
-    """Σ_k 1 / max(X·β_k, 1e-9)² of texel ``t``'s lobes β (N, K, 6) at features ``f`` (6,)."""
+
+
+@kernel(inline="always")
+def _features(sx, sy, f):
+    """The slope features [1, s_x, s_y, s_x², s_y², s_x s_y] of one sample into ``f`` (6,)
+    (:func:`fitter.prior.slope_features`)."""
+    f[0], f[1], f[2], f[3], f[4], f[5] = 1.0, sx, sy, sx * sx, sy * sy, sx * sy
+
+
+@kernel(inline="always")
+def _lobes_at(sx, sy, beta, t):
+    """Σ_k 1 / max(X·β_k, 1e-9)² of texel ``t``'s lobes β (N, K, 6) at the slope (s_x, s_y)."""
     e = 0.0
     for k in range(beta.shape[1]):
-        y = max(f[0] * beta[t, k, 0] + f[1] * beta[t, k, 1] + f[2] * beta[t, k, 2]
-                + f[3] * beta[t, k, 3] + f[4] * beta[t, k, 4] + f[5] * beta[t, k, 5], 1e-9)
+        y = max(1.0 * beta[t, k, 0] + sx * beta[t, k, 1] + sy * beta[t, k, 2]
+                + (sx * sx) * beta[t, k, 3] + (sy * sy) * beta[t, k, 4] + (sx * sy) * beta[t, k, 5], 1e-9)
         e += 1.0 / (y * y)
     return e
 
 
-@numba.njit(cache=True, nogil=True)
-def lobes_at_samples(beta, feats_t, cos4_t):
-    """E (N, Q) of the lobes β (N, K, 6) at per-texel features (N, Q, 6), cos⁴θ (N, Q)."""
+@kernel
+def lobes_at_samples(beta, slopes_t, cos4_t):
+    """E (N, Q) of the lobes β (N, K, 6) at per-texel slopes (N, Q, 2), cos⁴θ (N, Q)."""
     n, q = cos4_t.shape
     out = np.empty((n, q))
     for t in range(n):
         for j in range(q):
-            out[t, j] = _lobes_at(feats_t[t, j], beta, t) / cos4_t[t, j]
+            out[t, j] = _lobes_at(slopes_t[t, j, 0], slopes_t[t, j, 1], beta, t) / cos4_t[t, j]
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def lobes_at_directions(beta, feats, cos4):
+@kernel
+def _lobes_row(beta, t, fm, cos4, out):
+    """:func:`_lobes_at` / cos⁴θ of texel ``t``'s lobes at M common directions into
+    ``out`` (M,), from features held feature-major, ``fm`` (6, M): lobe by lobe, each a
+    loop over the directions that vectorises (the sums over the lobes run in the same
+    order as :func:`_lobes_at`'s, so the values are the same to the bit)."""
+    out[:] = 0.0
+    for k in range(beta.shape[1]):
+        b0, b1, b2, b3, b4, b5 = beta[t, k, 0], beta[t, k, 1], beta[t, k, 2], beta[t, k, 3], beta[t, k, 4], beta[t, k, 5]
+        for b in range(out.shape[0]):
+            y = max(fm[0, b] * b0 + fm[1, b] * b1 + fm[2, b] * b2 + fm[3, b] * b3 + fm[4, b] * b4 + fm[5, b] * b5,
+                    1e-9)
+            out[b] += 1.0 / (y * y)
+    for b in range(out.shape[0]):
+        out[b] = out[b] / cos4[b]
+
+
+@kernel
+def lobes_at_directions(beta, fm, cos4):
     """E (N, M) of every texel's lobes β (N, K, 6) at M common directions (features
-    (M, 6), cos⁴θ (M,))."""
-    n, nb = beta.shape[0], cos4.shape[0]
-    out = np.empty((n, nb))
-    for t in range(n):
-        for b in range(nb):
-            out[t, b] = _lobes_at(feats[b], beta, t) / cos4[b]
+    feature-major (6, M), cos⁴θ (M,))."""
+    out = np.empty((beta.shape[0], cos4.shape[0]))
+    for t in range(beta.shape[0]):
+        _lobes_row(beta, t, fm, cos4, out[t])
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def lobes_times_ratio(beta, feats, cos4, ratio, region):
+@kernel
+def lobes_times_ratio(beta, fm, cos4, ratio, region):
     """max(E · r, 0) (N, M): :func:`lobes_at_directions` times r = ``ratio`` (N, M) where
     ``region`` (N, M) and ratio > 0, else 1."""
-    n, nb = beta.shape[0], cos4.shape[0]
-    out = np.empty((n, nb))
-    for t in range(n):
-        for b in range(nb):
-            e = _lobes_at(feats[b], beta, t) / cos4[b]
+    out = np.empty((beta.shape[0], cos4.shape[0]))
+    for t in range(beta.shape[0]):
+        row = out[t]
+        _lobes_row(beta, t, fm, cos4, row)
+        for b in range(row.shape[0]):
             r = ratio[t, b]
-            out[t, b] = max(e * r if (region[t, b] and r > 0.0) else e, 0.0)
+            row[b] = max(row[b] * r if (region[t, b] and r > 0.0) else row[b], 0.0)
     return out
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _positive_max(e):
     """E_max: the largest positive entry of one texel's ``e`` (Q,), 0 where none is."""
     emax = 0.0
@@ -78,15 +102,18 @@ def _positive_max(e):
     return emax
 
 
-@numba.njit(cache=True, nogil=True)
-def lobe_normal_equations(e_t, weight_t, feats_t, cos4_t, power):
+@kernel
+def lobe_normal_equations(e_t, weight_t, slopes_t, cos4_t, power):
     """The weighted least squares of one lobe (:func:`fitter.prior.fit_lobe`), per texel:
     y = (E cos⁴)^(−½) and W = weight · E cos⁴ · (E / E_max)^power over E > 0; all (N, Q),
-    features (N, Q, 6). Returns Xᵀ W X (N, 6, 6), Xᵀ W y (N, 6), Σ W (N,) and the
-    smallest y of positive weight (N,; inf where none)."""
+    slopes (N, Q, 2), whose features X (:func:`_features`) are made here: read from
+    memory, the (N, Q, 6) features of a chunk made each call memory-bound. Returns
+    Xᵀ W X (N, 6, 6), Xᵀ W y (N, 6), Σ W (N,) and the smallest y of positive weight
+    (N,; inf where none)."""
     n, q = e_t.shape
     m, b = np.zeros((n, 6, 6)), np.zeros((n, 6))
     wsum, y_min = np.zeros(n), np.full(n, np.inf)
+    f = np.empty(6)
     for t in range(n):
         e = e_t[t]
         emax = _positive_max(e)
@@ -103,7 +130,7 @@ def lobe_normal_equations(e_t, weight_t, feats_t, cos4_t, power):
             wsum[t] += w
             if w > 0.0:
                 y_min[t] = min(y_min[t], y)
-            f = feats_t[t, j]
+            _features(slopes_t[t, j, 0], slopes_t[t, j, 1], f)
             for r in range(6):
                 wf = w * f[r]
                 b[t, r] += wf * y
@@ -115,7 +142,7 @@ def lobe_normal_equations(e_t, weight_t, feats_t, cos4_t, power):
     return m, b, wsum, y_min
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _weight_residual(e, e_fit, weight, emax, power):
     """W = weight (E/E_max)^power and r = Ê/E − 1 of one sample, (0, 0) where E ≤ 0."""
     if not e > 0.0:
@@ -124,7 +151,7 @@ def _weight_residual(e, e_fit, weight, emax, power):
     return weight * (rel if power == 1.0 else rel ** power), e_fit / e - 1.0
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def lobe_misfits(e_t, fit_t, weight_t, power):
     """Per texel (N, Q arrays): the misfit Σ W r² / Σ W and its noise part
     ½ Σ W' (r_j − r_{j−1})² / Σ W', W' = √(W_j W_{j−1}), over consecutive samples
@@ -151,7 +178,7 @@ def lobe_misfits(e_t, fit_t, weight_t, power):
     return misfit, noise
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def relative_change(tables, previous):
     """Mean over texels of ‖D − D_previous‖ / max(‖D_previous‖, 1e-30)."""
     n, total = tables.shape[0], 0.0

@@ -39,15 +39,16 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from . import lobe_kernels
+from .baseline_kernels import fresnel_at_samples
 from .anchors import check_stride, fit_anchored
 from .chunk_state import ChunkInputs, Round, Start, per_texel_options
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta
-from .prior import LobeFit, bin_features, fit_prior, noise_misfit, signal_weight, slope_features
+from .prior import LobeFit, bin_features, fit_prior, noise_misfit, signal_weight, slopes
 from .quality import relative_residual
 from .samples import TexelSamples
 from .sigma import SigmaLookup
-from .splat import FILL_RASTER, Splat, disk_stencil, observed_region, splat_and_fill
+from .splat import FILL_RASTER, Splat, observed_region, splat_and_fill
 from .splat_kernels import transposed
 from .joint_lobe import chunk_joint_fit, measured_eta
 from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
@@ -259,17 +260,17 @@ class PartialNDFFit:
         h = unit(wi + wo)                                         # docs/method.md §1
         cos_d = np.sum(wi * h, axis=-1)
         valid = s.valid & (wi[..., 2] > 0) & (h[..., 2] > 0)
-        feats, cos4 = slope_features(np.ascontiguousarray(h.transpose(1, 0, 2)))   # texel-major
-        idx, w = ops.bilinear_stencil(ops.NP, *g.continuous_coords(h), g.n_theta, g.n_phi)
-        splat = Splat((idx, w), g.size)
+        h_t = np.ascontiguousarray(h.transpose(1, 0, 2))                   # texel-major
+        slopes_t, cos4 = slopes(h_t)
+        splat = Splat.on_grid(g, h_t)
         joint, candidates = chunk_joint_fit(s, valid, fixed_eta, joint_texels)
         return ChunkInputs(
             rho=s.rho.astype(np.float64), valid=valid, cos_d=cos_d, cos_i=np.maximum(wi[..., 2], 0.0),
-            feats_t=feats, cos4_t=cos4,
+            slopes_t=np.ascontiguousarray(slopes_t), cos4_t=cos4,
             splat=splat, sigma=SigmaLookup(g, wi, wo),
-            region=observed_region(g, h, valid, self.raster, self.close),
-            sampled=splat.weights(valid.astype(np.float64)) > 0,
-            splat_disk=Splat(disk_stencil(h, FILL_RASTER), FILL_RASTER ** 2),
+            region=observed_region(g, h_t, valid, self.raster, self.close),
+            sampled=splat.touched(valid),
+            splat_disk=Splat.on_disk(h_t, FILL_RASTER),
             ok=valid.sum(0) >= self.min_samples,
             base=None if base_tables is None else self._normalised(base_tables, s.n_texels),
             folds=sample_folds(valid.shape[0], s.camera),
@@ -335,7 +336,7 @@ class PartialNDFFit:
         """The σ/D fixed-point iteration at ``start.eta``, from ``start``."""
         q, n = c.valid.shape
         tables, lobe, diffuse, previous = start.tables, start.lobe, start.diffuse, start.previous
-        fres = ops.fresnel_normalised(ops.NP, c.cos_d, start.eta[None])     # η is held
+        fres = fresnel_at_samples(c.cos_d, start.eta)                      # η is held
         changes = []
         for _ in range(self.max_iter):
             sigma = (np.ones((q, n)), np.ones((1, n))) if tables is None else c.sigma(tables)
@@ -361,11 +362,11 @@ class PartialNDFFit:
     def _store(self, sel, s: TexelSamples, c: ChunkInputs, r: Round):
         """The chunk's result: the last round's estimates, table or lobe (step 8)."""
         n, ok = c.ok.size, c.ok
-        fres = ops.fresnel_normalised(ops.NP, c.cos_d, r.start.eta[None])
+        fres = fresnel_at_samples(c.cos_d, r.start.eta)
         model, tables, ks, eta, diffuse = (held_out_choice(
             self.grid, s, c, r, fres, lambda: self._tabulate(c, r.e, r.lobe, with_ratio=False)[:2])
             if self.lobe_fallback else (np.full(n, TABLE, np.int8), r.tables, r.ks, r.start.eta, r.diffuse))
-        fres = ops.fresnel_normalised(ops.NP, c.cos_d, eta[None]) if (model == JOINT).any() else fres
+        fres = fresnel_at_samples(c.cos_d, eta) if (model == JOINT).any() else fres
         self.tables_[sel] = tables.reshape(n, *self.grid.shape)
         self.parametric_[sel], self.joint_[sel] = model != TABLE, model == JOINT
         self.eta_determined_[sel] = c.joint_candidates
@@ -408,7 +409,7 @@ class PartialNDFFit:
         (:func:`fitter.prior.lobe_misfit`); in :func:`fitter.refit.refit` too."""
         sweeps = self.sweeps if warm is None or search else self.warm_sweeps
         t = texels
-        return fit_prior(e, signal_weight(c.valid[:, t], e), c.feats_t[t], c.cos4_t[t],
+        return fit_prior(e, signal_weight(c.valid[:, t], e), c.slopes_t[t], c.cos4_t[t],
                          self.lobes, sweeps, warm, counts)
 
     @staticmethod
@@ -426,7 +427,7 @@ class PartialNDFFit:
         """Table of k_s D: prior × push-pulled ratio (1 without ``with_ratio``) in the observed
         region, the prior (:func:`fitter.refit.refit`: the completed table) outside; k_s, D (§5.6)."""
         g = self.grid
-        prior_s = transposed(lobe.evaluate(c.feats_t, c.cos4_t))
+        prior_s = transposed(lobe.evaluate(c.slopes_t, c.cos4_t))
         if with_ratio:
             filled = splat_and_fill(g, c.splat, c.splat_disk, *lobe_ratio(c.valid, e, prior_s), c.region)
             tables = lobe.times_ratio(*bin_features(g), filled, c.region)

@@ -46,12 +46,20 @@ LOBE_GAIN = 0.5
 NO_LOBE = np.array([1e6, 0.0, 0.0, 1e6, 1e6, 0.0])
 
 
+def slopes(h):
+    """The slopes s = −h_xy / max(h_z, 10⁻⁶) (..., 2) of unit vectors ``h`` (..., 3), in
+    which the lobe is a quadratic form, and cos⁴θ_h (...). The per-sample kernels make the
+    features of :func:`slope_features` from them as they read them."""
+    cz = np.maximum(h[..., 2], 1e-6)
+    return -h[..., :2] / cz[..., None], cz ** 4
+
+
 def slope_features(h):
     """Features [1, s_x, s_y, s_x², s_y², s_x s_y] of the slope-space lobe, (..., 6),
     and cos⁴θ_h."""
-    cz = np.maximum(h[..., 2], 1e-6)
-    sx, sy = -h[..., 0] / cz, -h[..., 1] / cz
-    return np.stack([np.ones_like(sx), sx, sy, sx * sx, sy * sy, sx * sy], -1), cz ** 4
+    s, cos4 = slopes(h)
+    sx, sy = s[..., 0], s[..., 1]
+    return np.stack([np.ones_like(sx), sx, sy, sx * sx, sy * sy, sx * sy], -1), cos4
 
 
 @lru_cache(maxsize=4)
@@ -88,20 +96,20 @@ class LobeFit:
             return None if a is None else a[sel]
         return LobeFit(self.beta[sel], take(self.residual), take(self.counts), take(self.pair))
 
-    def evaluate(self, feats_t, cos4_t):
-        """E (N, Q) at per-texel directions: features (N, Q, 6), cos⁴θ (N, Q), texel-major
-        (:func:`fitter.lobe_kernels.lobes_at_samples`)."""
-        return kernels.lobes_at_samples(*self._common(feats_t, cos4_t))
+    def evaluate(self, slopes_t, cos4_t):
+        """E (N, Q) at per-texel directions: slopes (N, Q, 2), cos⁴θ (N, Q), texel-major
+        (:func:`slopes`; :func:`fitter.lobe_kernels.lobes_at_samples`)."""
+        return kernels.lobes_at_samples(*self._common(slopes_t, cos4_t))
 
     def evaluate_shared(self, feats, cos4):
         """E of every texel at common directions: features (M, 6), cos⁴θ (M,) → (N, M)."""
-        return kernels.lobes_at_directions(*self._common(feats, cos4))
+        return kernels.lobes_at_directions(*self._common(feats.T, cos4))
 
     def times_ratio(self, feats, cos4, ratio, region):
         """max(E · r, 0) (N, M) of every texel at common directions (features (M, 6),
         cos⁴θ (M,)): r = ``ratio`` (N, M) where ``region`` (N, M) and ratio > 0, else 1
         (:func:`fitter.lobe_kernels.lobes_times_ratio`)."""
-        return kernels.lobes_times_ratio(*self._common(feats, cos4), np.ascontiguousarray(ratio, np.float64),
+        return kernels.lobes_times_ratio(*self._common(feats.T, cos4), np.ascontiguousarray(ratio, np.float64),
                                          np.ascontiguousarray(region, bool))
 
     def _common(self, feats, cos4):
@@ -162,10 +170,10 @@ def lobe_axes(beta):
     return alpha[:, 0], alpha[:, 1], np.arctan2(vec[:, 1, 0], vec[:, 0, 0]) % np.pi
 
 
-def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
+def fit_lobe(e, weight, slopes_t, cos4, power: float | None = None,
              alpha_max: float | None = None) -> np.ndarray:
     """One lobe: weighted linear least squares of (E cos⁴)^(−½) on the slope features,
-    per texel; ``e``, ``weight``, ``cos4`` (N, Q), ``feats_t`` (N, Q, 6) → β (N, 6).
+    per texel; ``e``, ``weight``, ``cos4`` (N, Q), ``slopes_t`` (N, Q, 2) → β (N, 6).
 
     The weight is made relative (× E cos⁴ = 1/y²) times (E/E_max)^power, so the fit
     minimises relative errors of E, the bright part counting most. Samples with E ≤ 0
@@ -173,7 +181,7 @@ def fit_lobe(e, weight, feats_t, cos4, power: float | None = None,
     """
     power = LOBE_WEIGHT_POWER if power is None else power
     m, b, wsum, y_min = kernels.lobe_normal_equations(   # Xᵀ W X, Xᵀ W y (compiled)
-        *(np.ascontiguousarray(a, np.float64) for a in (e, weight, feats_t, cos4)), float(power))
+        *(np.ascontiguousarray(a, np.float64) for a in (e, weight, slopes_t, cos4)), float(power))
     m += 1e-9 * np.trace(m, axis1=1, axis2=2)[:, None, None] * np.eye(6) + 1e-30 * np.eye(6)
     beta = np.linalg.solve(m, b[..., None])[..., 0]
     beta[wsum <= 0] = NO_LOBE
@@ -204,28 +212,28 @@ def noise_misfit(e, e_fit, weight):
 
 
 # -- sums of lobes -------------------------------------------------------------------------
-def _local_weight(e, feats_t, weight, radius):
+def _local_weight(e, slopes_t, weight, radius):
     """``weight`` times a Gaussian window (in slope space) around each texel's brightest
     sample of ``e``: it isolates one lobe for the initial fit. (N, Q) arrays."""
     k = np.argmax(np.where(weight > 0, e, -np.inf), axis=1)
-    centre = feats_t[np.arange(e.shape[0]), k, 1:3]                   # (N, 2)
-    d2 = np.sum((feats_t[..., 1:3] - centre[:, None]) ** 2, -1)
+    centre = slopes_t[np.arange(e.shape[0]), k]                       # (N, 2)
+    d2 = np.sum((slopes_t - centre[:, None]) ** 2, -1)
     return weight * np.exp(-0.5 * d2 / radius ** 2)
 
 
-def fit_lobes(e, weight, feats_t, cos4, lobes: int = 1, sweeps: int = 6,
+def fit_lobes(e, weight, slopes_t, cos4, lobes: int = 1, sweeps: int = 6,
               radius: float = 0.15, init=None) -> LobeFit:
     """A sum of ``lobes`` lobes for estimates ``e`` with ``weight`` and ``cos4`` (N, Q),
-    features (N, Q, 6). Lobe k starts as a fit inside a window of ``radius``
+    slopes (N, Q, 2). Lobe k starts as a fit inside a window of ``radius``
     (slopes) around the brightest sample of what lobes < k leave; then ``sweeps``
     EM-like rounds refit each lobe to its share E · E_k / Σ_j E_j of the data (shares
     stay positive, unlike plain residuals). ``init`` (N, lobes, 6) warm-starts the
     rounds instead."""
     def one(beta):
-        return LobeFit(beta[:, None], None).evaluate(feats_t, cos4)
+        return LobeFit(beta[:, None], None).evaluate(slopes_t, cos4)
 
     if lobes == 1:
-        beta = fit_lobe(e, weight, feats_t, cos4, alpha_max=ALPHA_MAX_SINGLE)
+        beta = fit_lobe(e, weight, slopes_t, cos4, alpha_max=ALPHA_MAX_SINGLE)
         return LobeFit(beta[:, None], lobe_misfit(e, one(beta), weight))
     betas, parts = [], []
     if init is not None:
@@ -234,19 +242,19 @@ def fit_lobes(e, weight, feats_t, cos4, lobes: int = 1, sweeps: int = 6,
     for _ in range(lobes if init is None else 0):
         rest = e - sum(parts) if parts else e
         # The window only constrains the lobe near its peak: cap its width at 2 radii.
-        betas.append(fit_lobe(rest, _local_weight(rest, feats_t, weight, radius), feats_t, cos4,
+        betas.append(fit_lobe(rest, _local_weight(rest, slopes_t, weight, radius), slopes_t, cos4,
                               alpha_max=2.0 * radius))
         parts.append(one(betas[-1]))
     for _ in range(sweeps):
         total = np.maximum(sum(parts), 1e-300)
         shares = [e * pk / total for pk in parts]
         for k in range(lobes):
-            betas[k] = fit_lobe(shares[k], weight, feats_t, cos4)
+            betas[k] = fit_lobe(shares[k], weight, slopes_t, cos4)
             parts[k] = one(betas[k])
     return LobeFit(np.stack(betas, 1), lobe_misfit(e, sum(parts), weight))
 
 
-def fit_lobes_auto(e, weight, feats_t, cos4, counts=None, sweeps: int = 6,
+def fit_lobes_auto(e, weight, slopes_t, cos4, counts=None, sweeps: int = 6,
                    init=None) -> LobeFit:
     """One or two lobes per texel. With ``counts`` None both priors are fitted and a
     texel gets two where their misfit is below LOBE_GAIN × the single lobe's (a second
@@ -257,7 +265,7 @@ def fit_lobes_auto(e, weight, feats_t, cos4, counts=None, sweeps: int = 6,
     n = e.shape[0]
 
     def part(sel, k):
-        sub = fit_lobes(e[sel], weight[sel], feats_t[sel], cos4[sel], k,
+        sub = fit_lobes(e[sel], weight[sel], slopes_t[sel], cos4[sel], k,
                         sweeps=sweeps, init=None if init is None or k == 1 else init[sel])
         return sub.beta, sub.residual
 
@@ -271,8 +279,8 @@ def fit_lobes_auto(e, weight, feats_t, cos4, counts=None, sweeps: int = 6,
         fits = {1: (np.zeros((n, 1, 6)), np.zeros(n)), 2: (np.zeros((n, 2, 6)), np.zeros(n))}
         for k, sel in ((1, ~two), (2, two)):
             if sel.any():
-                # all texels alike: the whole chunk, so no copies of its (N, Q, 6)
-                # features in each of the round's many prior fits
+                # all texels alike: the whole chunk, so no copies of its (N, Q, 2)
+                # slopes in each of the round's many prior fits
                 sel = slice(None) if sel.all() else sel
                 fits[k][0][sel], fits[k][1][sel] = part(sel, k)
         (b1, r1), (b2, r2) = fits[1], fits[2]
@@ -282,15 +290,15 @@ def fit_lobes_auto(e, weight, feats_t, cos4, counts=None, sweeps: int = 6,
     return LobeFit(beta, np.where(two, r2, r1), counts=np.where(two, 2, 1), pair=pair)
 
 
-def fit_prior(e, weight, feats_t, cos4, lobes, sweeps: int, warm: LobeFit | None = None,
+def fit_prior(e, weight, slopes_t, cos4, lobes, sweeps: int, warm: LobeFit | None = None,
               counts=None) -> LobeFit:
     """The prior of ``lobes`` lobes (an int, or "auto": :func:`fit_lobes_auto`, with the
     per-texel ``counts`` once chosen) for estimates ``e`` and ``weight`` (Q, N, as the
-    fit holds its samples; fitted texel-major), features (N, Q, 6) and cos⁴θ (N, Q),
+    fit holds its samples; fitted texel-major), slopes (N, Q, 2) and cos⁴θ (N, Q),
     warm-started from the fit ``warm`` (its two-lobe fit, for "auto")."""
     e, weight = texel_major(e), texel_major(weight)
     if lobes == "auto":
         init = None if warm is None else (warm.pair if warm.pair is not None else warm.beta)
-        return fit_lobes_auto(e, weight, feats_t, cos4, counts, sweeps, init)
-    return fit_lobes(e, weight, feats_t, cos4, lobes, sweeps=sweeps,
+        return fit_lobes_auto(e, weight, slopes_t, cos4, counts, sweeps, init)
+    return fit_lobes(e, weight, slopes_t, cos4, lobes, sweeps=sweeps,
                      init=None if warm is None else warm.beta)

@@ -12,10 +12,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from microfacet import ops
 from microfacet.grid import NDFGrid
 from microfacet.tables import SIGMA_GRID
 
+from . import stencil_kernels
 from .splat_kernels import gather, transposed
 
 
@@ -38,18 +38,13 @@ class SigmaLookup:
         # one view: σ(o) once per texel, (1, N, 3); several cameras: one per sample
         wo = wo[None] if wo.ndim == 2 else wo
         self.q = len(wi)
-        k = np.concatenate([wi, wo], axis=0)                          # (Q + 1 or 2Q, N, 3)
-        idx, self.w = ops.bilinear_stencil(ops.NP, *sigma_grid.continuous_coords(k),
-                                           sigma_grid.n_theta, sigma_grid.n_phi)
-        idx = np.stack(idx)                                           # (4, Q+1, N)
-        # the cells used, ascending, and each index's place among them (np.unique's
-        # result, without sorting 4 (Q + 1) N indices: the cells are few)
-        used = np.flatnonzero(np.bincount(idx.ravel(), minlength=sigma_grid.size))
-        place = np.zeros(sigma_grid.size, np.int64)
-        place[used] = np.arange(used.size)
+        k = np.ascontiguousarray(np.concatenate([wi, wo], axis=0).transpose(1, 0, 2))   # (N, Q + 1 or 2Q, 3)
         # per texel (N, Q+1, 4), as fitter.splat_kernels.gather takes a stencil
-        self.idx = np.ascontiguousarray(place[idx].transpose(2, 1, 0))
-        self.w = np.ascontiguousarray(np.stack(np.broadcast_arrays(*self.w), -1).transpose(1, 0, 2))
+        self.idx = np.empty((*k.shape[:2], 4), np.int32)
+        self.w = np.empty((*k.shape[:2], 4))
+        stencil_kernels.grid_stencil(*sigma_grid.continuous_coords(k), sigma_grid.n_theta, sigma_grid.n_phi,
+                                     self.idx, self.w)
+        used = stencil_kernels.used_cells(self.idx, sigma_grid.size)   # idx now names places in `used`
         self.S = _sigma_matrix(grid, sigma_grid)[used]                # (U, size)
 
     def __call__(self, tables):

@@ -26,6 +26,7 @@ import scipy.sparse as sp
 from microfacet.grid import NDFGrid
 
 from . import splat_kernels as kernels
+from . import stencil_kernels as stencils
 
 #: Cells per side of the raster over the projected disk on which holes in the observed
 #: region are filled (:func:`splat_and_fill`); a cell is 1/32 of the disk's radius
@@ -38,16 +39,35 @@ FULL_WEIGHT = 0.25
 
 class Splat:
     """Weighted bilinear splatting of per-sample values (Q, N) of N texels into N grids of
-    ``size`` cells, for a fixed stencil (4 × (Q, N) cell indices and weights), held per
-    texel (N, Q, 4) for the compiled kernels of :mod:`fitter.splat_kernels`."""
+    ``size`` cells, for a fixed stencil held per texel, ``idx`` (N, Q, 4) int32 cell
+    indices and ``w`` (N, Q, 4) float32 weights, as the compiled kernels of
+    :mod:`fitter.splat_kernels` take it (:meth:`on_grid`, :meth:`on_disk`)."""
 
-    def __init__(self, stencil, size: int):
-        idx, w = stencil
-        q, n = idx[0].shape
-        self.n, self.size = n, size
-        self.idx = np.ascontiguousarray(np.stack(idx, -1).transpose(1, 0, 2), dtype=np.int32)
-        self.w = np.ascontiguousarray(np.stack([np.broadcast_to(wk, (q, n)) for wk in w], -1)
-                                      .transpose(1, 0, 2), dtype=np.float32)
+    def __init__(self, idx, w, size: int):
+        self.n, self.size = idx.shape[0], size
+        self.idx = np.ascontiguousarray(idx, np.int32)
+        self.w = np.ascontiguousarray(w, np.float32)
+
+    @classmethod
+    def on_grid(cls, grid: NDFGrid, h_t) -> Splat:
+        """Into the bins of ``grid``, for half vectors ``h_t`` (N, Q, 3), texel-major: the
+        bilinear stencil of the renderer's lookup (:func:`microfacet.ops.bilinear_stencil`)."""
+        idx, w = _texel_major_stencil(h_t.shape[:2], np.float32)
+        stencils.grid_stencil(*grid.continuous_coords(h_t), grid.n_theta, grid.n_phi, idx, w)
+        return cls(idx, w, grid.size)
+
+    @classmethod
+    def on_disk(cls, h_t, raster: int) -> Splat:
+        """Onto the raster × raster cells over the projected disk, for ``h_t`` (N, Q, 3)
+        (:func:`fitter.stencil_kernels.disk_stencil`)."""
+        idx, w = _texel_major_stencil(h_t.shape[:2], np.float32)
+        stencils.disk_stencil(np.ascontiguousarray(h_t, np.float64), raster, idx, w)
+        return cls(idx, w, raster * raster)
+
+    def touched(self, use):
+        """(N, size) bool: the cells where a splat of the samples ``use`` (Q, N) bool
+        holds weight (``self.weights(use) > 0``)."""
+        return stencils.touched(self.idx, self.w, np.ascontiguousarray(use.T), self.size)
 
     def __call__(self, values, weights):
         """Weighted means (0 where no weight) and summed weights, both (N, size)."""
@@ -64,6 +84,11 @@ class Splat:
         return kernels.transposed(kernels.gather(self.idx, self.w, np.ascontiguousarray(tables, np.float64)))
 
 
+def _texel_major_stencil(shape, dtype):
+    """Empty (N, M, 4) cell indices (int32) and weights (``dtype``) of a stencil."""
+    return np.empty((*shape, 4), np.int32), np.empty((*shape, 4), dtype)
+
+
 # -- push-pull (Gortler et al. 1996) -------------------------------------------------------
 def push_pull(values, weights):
     """Fill (N, a, b) ``values`` where ``weights`` (in [0, 1]) are low, from a pyramid of
@@ -76,24 +101,13 @@ def push_pull(values, weights):
 
 
 # -- filling on the projected disk ---------------------------------------------------------
-def disk_stencil(h, raster: int):
-    """Bilinear stencil of unit vectors (..., 3) on a raster × raster grid of cell centres
-    over the projected disk (h_x, h_y) ∈ [−1, 1]²: 4 flat cell indices, 4 weights."""
-    x = np.clip((h[..., :2] + 1.0) * (0.5 * raster) - 0.5, 0.0, raster - 1.0)
-    i0 = np.minimum(np.floor(x).astype(np.int64), raster - 2)
-    f = x - i0
-    (cx, cy), (fx, fy) = np.moveaxis(i0, -1, 0), np.moveaxis(f, -1, 0)
-    idx = (cy * raster + cx, cy * raster + cx + 1, (cy + 1) * raster + cx, (cy + 1) * raster + cx + 1)
-    w = ((1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx)
-    return idx, w
-
-
 @lru_cache(maxsize=4)
 def _bin_disk_stencil(grid: NDFGrid, raster: int):
-    """Bilinear stencil of the grid's bin centres on the disk raster: (bins, 4) cell
-    indices and weights."""
-    idx, w = disk_stencil(grid.centre_directions.reshape(-1, 3), raster)
-    return np.stack(idx, -1).astype(np.int64), np.stack(w, -1).astype(np.float64)
+    """Bilinear stencil of the grid's bin centres on the disk raster
+    (:func:`fitter.stencil_kernels.disk_stencil`): (bins, 4) cell indices and weights."""
+    idx, w = _texel_major_stencil((1, grid.size), np.float64)
+    stencils.disk_stencil(grid.centre_directions.reshape(1, -1, 3), raster, idx, w)
+    return idx[0].astype(np.int64), w[0]
 
 
 @lru_cache(maxsize=4)
@@ -106,7 +120,7 @@ def _bin_disk_lookup(grid: NDFGrid, raster: int) -> sp.csr_matrix:
 
 
 def fill_on_disk(grid: NDFGrid, splat: Splat, values, weights, raster: int = FILL_RASTER):
-    """Per-sample ``values`` (Q, N) splatted (``splat``, made with :func:`disk_stencil` at
+    """Per-sample ``values`` (Q, N) splatted (``splat``, made by :meth:`Splat.on_disk` at
     ``raster``) on a raster over the projected disk (h_x, h_y), filled by push-pull and
     looked up bilinearly at the centres of the grid's bins: (N, grid.size). There,
     neighbouring cells are close in angle everywhere; in (ring, φ) index space the
@@ -132,6 +146,24 @@ def splat_and_fill(grid: NDFGrid, splat: Splat, splat_disk: Splat, values, weigh
                                   raster, FULL_WEIGHT)
 
 
+def held_out_table_errors(grid: NDFGrid, splat: Splat, splat_disk: Splat, values, weights, folds, region, prior,
+                          e, scale):
+    """Per fold f of ``folds`` (Q,) (in the order of ``np.unique``) and texel: Σ over the
+    samples of fold f of (scale (prior × r − e))², r the table of :func:`splat_and_fill`
+    made without fold f (1 outside ``region`` and where not positive), interpolated at
+    the sample: (F, N); per-sample arrays (Q, N). The cross-validation of
+    :func:`fitter.validation.held_out_errors`, in one compiled pass per texel and fold
+    (:func:`fitter.splat_kernels.held_out_table_errors`) that evaluates the table only
+    where the held-out samples read it."""
+    raster = int(round(np.sqrt(splat_disk.size)))
+    lut_idx, lut_w = _bin_disk_stencil(grid, raster)
+    folds = np.asarray(folds)
+    return kernels.held_out_table_errors(
+        splat.idx, splat.w, splat_disk.idx, splat_disk.w, *(kernels.texel_major(a) for a in (values, weights)),
+        folds, np.unique(folds), lut_idx, lut_w, np.ascontiguousarray(region, bool), raster, FULL_WEIGHT,
+        *(kernels.texel_major(a) for a in (prior, e, scale)))
+
+
 # -- the observed region -------------------------------------------------------------------
 def _disk_cells(h, raster: int):
     """Cell index of unit vectors (..., 3) in a raster × raster grid over (h_x, h_y)."""
@@ -139,33 +171,12 @@ def _disk_cells(h, raster: int):
     return ij[..., 1] * raster + ij[..., 0]
 
 
-def _dilate(mask, r):
-    out = mask.copy()
-    for di in range(-r, r + 1):
-        for dj in range(-r, r + 1):
-            if di or dj:
-                out |= _shift(mask, di, dj)
-    return out
-
-
-def _shift(mask, di, dj):
-    """Shift (N, G, G) booleans by (di, dj) cells, filling with False."""
-    out = np.zeros_like(mask)
-    g = mask.shape[1]
-    si, di_ = slice(max(di, 0), g + min(di, 0)), slice(max(-di, 0), g + min(-di, 0))
-    sj, dj_ = slice(max(dj, 0), g + min(dj, 0)), slice(max(-dj, 0), g + min(-dj, 0))
-    out[:, si, sj] = mask[:, di_, dj_]
-    return out
-
-
-def observed_region(grid: NDFGrid, h, use, raster: int = 32, close: int = 1):
+def observed_region(grid: NDFGrid, h_t, use, raster: int = 32, close: int = 1):
     """(N, grid.size) bool: bins inside the region covered by the samples ``use`` (Q, N)
-    at half vectors ``h`` (Q, N, 3): the morphological closing (radius ``close`` cells)
-    of the occupied cells of a raster over (h_x, h_y)."""
-    n = use.shape[1]
-    cells = _disk_cells(h, raster)
-    flat = (np.arange(n)[None, :] * raster * raster + cells)[use]
-    occ = np.bincount(flat, minlength=n * raster * raster).reshape(n, raster, raster) > 0
-    closed = ~_dilate(~_dilate(occ, close), close) if close else occ
+    at half vectors ``h_t`` (N, Q, 3, texel-major): the morphological closing (radius
+    ``close`` cells) of the occupied cells of a raster over (h_x, h_y)
+    (:func:`fitter.stencil_kernels.occupied_raster`)."""
+    closed = stencils.occupied_raster(np.ascontiguousarray(h_t, np.float64), np.ascontiguousarray(use.T),
+                                      raster, close)
     bin_cells = _disk_cells(grid.centre_directions.reshape(-1, 3), raster)
-    return np.ascontiguousarray(closed.reshape(n, -1)[:, bin_cells])   # as the kernels take it
+    return np.ascontiguousarray(closed[:, bin_cells])   # as the kernels take it

@@ -14,14 +14,16 @@ every jump lands in the same cache set (:func:`transposed` turns one into the ot
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from .jit import kernel
+
 
 #: Tile edge of :func:`transposed`: both tiles' rows stay in the L1 cache.
 _TILE = 64
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def transposed(a):
     """``a.T`` of a 2-D float64 array as a new C-contiguous array, tile by tile (numpy's
     copy of a transposed view walks one side with a large stride)."""
@@ -41,7 +43,7 @@ def texel_major(a):
     return transposed(np.asarray(a, np.float64))
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _accumulate(idx, w, values, weights, t, num, den):
     """Texel ``t``'s weighted splat into ``num`` (Σ w v) and ``den`` (Σ w)."""
     for q in range(idx.shape[1]):
@@ -56,7 +58,7 @@ def _accumulate(idx, w, values, weights, t, num, den):
             num[c] += a * vq
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def splat_sums(idx, w, values, weights, size):
     """Weighted means (0 where no weight) and summed weights, (N, size) each."""
     n = idx.shape[0]
@@ -71,7 +73,7 @@ def splat_sums(idx, w, values, weights, size):
     return mean, den
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def splat_weights(idx, w, weights, size):
     """The summed weights (N, size) alone."""
     n = idx.shape[0]
@@ -84,7 +86,7 @@ def splat_weights(idx, w, weights, size):
     return den
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def gather(idx, w, tables):
     """Flat tables (N, size) interpolated at the samples with the stencil: (N, Q)."""
     n, q = idx.shape[0], idx.shape[1]
@@ -101,7 +103,7 @@ def gather(idx, w, tables):
 # -- push-pull (Gortler et al. 1996) on one texel's raster, float32 ------------------------------
 # The pyramid's buffers are made once per call (:func:`pyramid`) and reused for every
 # texel: allocating each level's arrays per texel cost as much as the arithmetic.
-@numba.njit(cache=True, nogil=True)
+@kernel
 def pyramid(na, nb):
     """Buffers of push-pull on an ``na`` × ``nb`` raster, finest level first: per level
     the premultiplied values, the weights, the filled values and the rows of the
@@ -119,14 +121,14 @@ def pyramid(na, nb):
     return vws, ws, vs, rows
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _unpremultiply(vw, w, v):
     for i in range(vw.shape[0]):
         for j in range(vw.shape[1]):
             v[i, j] = vw[i, j] / max(w[i, j], np.float32(1e-30)) if w[i, j] > 0 else np.float32(0.0)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _pull(vw, w, cvw, cw):
     """The next level down into ``cvw``, ``cw``: 2 × 2 block sums (zero beyond odd
     edges), weights clamped to 1 and the values rescaled with them."""
@@ -145,7 +147,7 @@ def _pull(vw, w, cvw, cw):
             cvw[i, j] = vs * (clamp / max(ws, np.float32(1e-30)))
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _push(v, w, coarse, rows):
     """``v`` (weights ``w``) blended in place towards the bilinear upsampling of
     ``coarse`` (linear between cell centres, edges clamped; rows first, then columns)."""
@@ -164,21 +166,72 @@ def _push(v, w, coarse, rows):
             v[i, j] = w[i, j] * v[i, j] + (np.float32(1.0) - w[i, j]) * up
 
 
-@numba.njit(cache=True, nogil=True)
+# The same two steps where the finer level's sides are even (every level of a
+# power-of-two raster, as FILL_RASTER is): no edge is odd, so the loops need no bounds
+# tests or per-cell parity, and they run 2-5 times as fast. Same arithmetic in the same
+# order, so the same float32 results (tests/fitter/test_splat_kernels.py).
+@kernel
+def _pull_even(vw, w, cvw, cw):
+    """:func:`_pull` of an even-sided level."""
+    ma, mb = cvw.shape
+    for i in range(ma):
+        w0, w1, v0, v1 = w[2 * i], w[2 * i + 1], vw[2 * i], vw[2 * i + 1]
+        for j in range(mb):
+            b = 2 * j
+            ws = ((w0[b] + w1[b]) + w0[b + 1]) + w1[b + 1]
+            vs = ((v0[b] + v1[b]) + v0[b + 1]) + v1[b + 1]
+            clamp = min(ws, np.float32(1.0))
+            cw[i, j] = clamp
+            cvw[i, j] = vs * (clamp / max(ws, np.float32(1e-30)))
+
+
+@kernel(inline="always")
+def _blend(v, w, j, up):
+    v[j] = w[j] * v[j] + (np.float32(1.0) - w[j]) * up
+
+
+@kernel
+def _push_even(v, w, coarse, rows):
+    """:func:`_push` into an even-sided level: column 2m + 1 of a row blends towards
+    ¾ row[m] + ¼ row[m + 1], column 2m + 2 towards ¾ row[m + 1] + ¼ row[m]."""
+    na, nb = v.shape
+    ma, mb = coarse.shape
+    q, h = np.float32(0.75), np.float32(0.25)
+    row = rows[0]
+    for i in range(na):
+        c = i // 2
+        o = max(c - 1, 0) if i % 2 == 0 else min(c + 1, ma - 1)
+        cc, co, vi, wi = coarse[c], coarse[o], v[i], w[i]
+        for j in range(mb):
+            row[j] = q * cc[j] + h * co[j]
+        _blend(vi, wi, 0, q * row[0] + h * row[0])
+        for m in range(mb - 1):
+            _blend(vi, wi, 2 * m + 1, q * row[m] + h * row[m + 1])
+            _blend(vi, wi, 2 * m + 2, q * row[m + 1] + h * row[m])
+        _blend(vi, wi, nb - 1, q * row[mb - 1] + h * row[mb - 1])
+
+
+@kernel
 def _push_pull_levels(vws, ws, vs, rows):
     """Push-pull of the raster in ``vws[0]``, ``ws[0]`` (premultiplied values, weights):
     the filled values in ``vs[0]``."""
     top = len(vws) - 1
     for k in range(1, top + 1):
-        _pull(vws[k - 1], ws[k - 1], vws[k], ws[k])
+        if vws[k - 1].shape[0] % 2 == 0 and vws[k - 1].shape[1] % 2 == 0:
+            _pull_even(vws[k - 1], ws[k - 1], vws[k], ws[k])
+        else:
+            _pull(vws[k - 1], ws[k - 1], vws[k], ws[k])
     _unpremultiply(vws[top], ws[top], vs[top])
     for k in range(top - 1, -1, -1):
         _unpremultiply(vws[k], ws[k], vs[k])
-        _push(vs[k], ws[k], vs[k + 1], rows[k])
+        if vs[k].shape[0] % 2 == 0 and vs[k].shape[1] % 2 == 0:
+            _push_even(vs[k], ws[k], vs[k + 1], rows[k])
+        else:
+            _push(vs[k], ws[k], vs[k + 1], rows[k])
     return vs[0]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def push_pull(vw, w):
     """Push-pull of N rasters (N, a, b) of premultiplied values (float32)."""
     out = np.empty_like(vw)
@@ -191,7 +244,7 @@ def push_pull(vw, w):
 
 
 # -- the ratio table of fitter.splat.splat_and_fill ------------------------------------------------
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _disk_raster(num, den, full, vw, wr):
     """The disk raster's means and weights min(Σw / ``full``, 1) into ``vw``, ``wr``,
     premultiplied, float32, as push-pull takes them."""
@@ -206,7 +259,49 @@ def _disk_raster(num, den, full, vw, wr):
             vw[i, j] = v * wc
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
+def _fill_texel(pidx, pw, didx, dw, values, weights, t, region_t, full, num, den, buf):
+    """Texel ``t``'s splat into the bins (``num``, ``den``: Σ w v and Σ w) and, where a bin
+    of ``region_t`` holds less weight than ``full``, the disk raster filled by push-pull
+    (``buf``: cnum, cden and :func:`pyramid`'s buffers); the filled raster, flat (stale
+    where no bin is thin: then no bin reads it)."""
+    cnum, cden, vws, ws, vs, rows = buf
+    num[:] = 0.0
+    den[:] = 0.0
+    _accumulate(pidx, pw, values, weights, t, num, den)
+    for b in range(num.shape[0]):
+        if region_t[b] and den[b] < full:
+            cnum[:] = 0.0
+            cden[:] = 0.0
+            _accumulate(didx, dw, values, weights, t, cnum, cden)
+            _disk_raster(cnum, cden, full, vws[0], ws[0])
+            return _push_pull_levels(vws, ws, vs, rows).ravel()
+    return vs[0].ravel()
+
+
+@kernel(inline="always")
+def _bin_value(num, den, filled, lut_idx, lut_w, full, b):
+    """Bin ``b``'s value: its own mean, blended towards the filled raster's value at its
+    centre as its summed weight falls below ``full``."""
+    d = den[b]
+    polar = num[b] / max(d, 1e-300) if d > 0.0 else 0.0
+    wb = min(d / full, 1.0)
+    fill = 0.0
+    if wb < 1.0:
+        for k in range(4):
+            fill += filled[lut_idx[b, k]] * lut_w[b, k]
+    return wb * polar + (1.0 - wb) * fill
+
+
+@kernel
+def _fill_buffers(size, raster):
+    """Scratch of :func:`_fill_texel`: the bins' sums, the raster's, the pyramid."""
+    vws, ws, vs, rows = pyramid(raster, raster)
+    return (np.empty(size), np.empty(size),
+            (np.empty(raster * raster), np.empty(raster * raster), vws, ws, vs, rows))
+
+
+@kernel
 def splat_and_fill(pidx, pw, didx, dw, values, weights, lut_idx, lut_w, region, raster, full):
     """Per texel: ``values`` (N, Q) splatted with ``weights`` into the grid's bins
     (stencil ``pidx``, ``pw``) and onto the disk raster (``didx``, ``dw``); the raster
@@ -217,34 +312,46 @@ def splat_and_fill(pidx, pw, didx, dw, values, weights, lut_idx, lut_w, region, 
     texel with no bin below ``full`` there needs no push-pull. Returns (N, size)."""
     n, size = region.shape
     out = np.zeros((n, size))
-    num, den = np.empty(size), np.empty(size)
-    cnum, cden = np.empty(raster * raster), np.empty(raster * raster)
-    vws, ws, vs, rows = pyramid(raster, raster)
+    num, den, buf = _fill_buffers(size, raster)
     for t in range(n):
-        num[:] = 0.0
-        den[:] = 0.0
-        _accumulate(pidx, pw, values, weights, t, num, den)
-        thin = False
+        filled = _fill_texel(pidx, pw, didx, dw, values, weights, t, region[t], full, num, den, buf)
         for b in range(size):
-            if region[t, b] and den[b] < full:
-                thin = True
-                break
-        filled = vs[0].ravel()      # read at thin bins only, so only after the push-pull below
-        if thin:
-            cnum[:] = 0.0
-            cden[:] = 0.0
-            _accumulate(didx, dw, values, weights, t, cnum, cden)
-            _disk_raster(cnum, cden, full, vws[0], ws[0])
-            filled = _push_pull_levels(vws, ws, vs, rows).ravel()
-        for b in range(size):
-            if not region[t, b]:
-                continue
-            d = den[b]
-            polar = num[b] / max(d, 1e-300) if d > 0.0 else 0.0
-            wb = min(d / full, 1.0)
-            fill = 0.0
-            if wb < 1.0:
+            if region[t, b]:
+                out[t, b] = _bin_value(num, den, filled, lut_idx, lut_w, full, b)
+    return out
+
+
+@kernel
+def held_out_table_errors(pidx, pw, didx, dw, ratio, weights, folds, fold_ids, lut_idx, lut_w, region, raster,
+                          full, prior, e, scale):
+    """The held-out errors (F, N) of :func:`fitter.validation.held_out_errors`' table: per
+    texel and fold f of ``fold_ids`` (F,), ``ratio`` splatted and filled as
+    :func:`splat_and_fill` does with the weights of the samples of fold f (``folds``
+    (Q,)) set to 0, the ratio table (1 outside ``region`` and where the fill is not
+    positive) interpolated at the held-out samples, and Σ (scale (prior × that − e))²
+    over them. Per-sample arrays (N, Q), texel-major. The table is evaluated only at the
+    held-out samples' cells; the result is that of the numpy form to the bit."""
+    n, size = region.shape
+    q = ratio.shape[1]
+    out = np.zeros((fold_ids.size, n))
+    num, den, buf = _fill_buffers(size, raster)
+    w_fold = np.empty((1, q))
+    for t in range(n):
+        for f in range(fold_ids.size):
+            for j in range(q):
+                w_fold[0, j] = 0.0 if folds[j] == fold_ids[f] else weights[t, j]
+            filled = _fill_texel(pidx[t:t + 1], pw[t:t + 1], didx[t:t + 1], dw[t:t + 1], ratio[t:t + 1], w_fold, 0,
+                                 region[t], full, num, den, buf)
+            err = 0.0
+            for j in range(q):
+                if folds[j] != fold_ids[f]:
+                    continue
+                s = 0.0
                 for k in range(4):
-                    fill += filled[lut_idx[b, k]] * lut_w[b, k]
-            out[t, b] = wb * polar + (1.0 - wb) * fill
+                    b = pidx[t, j, k]
+                    v = _bin_value(num, den, filled, lut_idx, lut_w, full, b) if region[t, b] else 0.0
+                    s += (v if v > 0.0 else 1.0) * pw[t, j, k]
+                d = scale[t, j] * (prior[t, j] * s - e[t, j])
+                err += d * d
+            out[f, t] = err
     return out

@@ -34,7 +34,7 @@ from microfacet import ops
 from .joint_lobe import joint_fold_errors, joint_tables
 from .prior import signal_weight
 from .samples import several_cameras
-from .splat import splat_and_fill
+from .splat import held_out_table_errors
 
 #: Folds of the cross-validation with one camera: the samples of every K-th light.
 K_FOLDS = 4
@@ -76,15 +76,9 @@ def held_out_errors(grid, c, e, prior_s, scale, folds):
     """
     ratio, weight = lobe_ratio(c.valid, e, prior_s)
     scale = np.where(c.valid, scale, 0.0)
-    err_table, err_lobe = [], []
-    for f in np.unique(folds):
-        held = (folds == f)[:, None]
-        filled = splat_and_fill(grid, c.splat, c.splat_disk, ratio, np.where(held, 0.0, weight), c.region)
-        ratio_bins = np.where(c.region & (filled > 0), filled, 1.0)
-        predicted = prior_s * c.splat.gather(ratio_bins)
-        err_table.append(np.sum(np.where(held, scale * (predicted - e), 0.0) ** 2, 0))
-        err_lobe.append(np.sum(np.where(held, scale * (prior_s - e), 0.0) ** 2, 0))
-    return np.array(err_table), np.array(err_lobe)
+    err_table = held_out_table_errors(grid, c.splat, c.splat_disk, ratio, weight, folds, c.region, prior_s, e, scale)
+    err_lobe = [np.sum(np.where((folds == f)[:, None], scale * (prior_s - e), 0.0) ** 2, 0) for f in np.unique(folds)]
+    return err_table, np.array(err_lobe)
 
 
 #: The candidates of the held-out choice, in the order of the errors' first axis.

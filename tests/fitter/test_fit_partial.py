@@ -13,7 +13,7 @@ from fitter.prior import noise_misfit
 from fitter.partial import PartialNDFFit
 from fitter.refit import refit
 from fitter.samples import extract_samples, reference_samples
-from fitter.splat import Splat, disk_stencil, fill_on_disk, push_pull
+from fitter.splat import Splat, fill_on_disk, push_pull
 from microfacet.analytic import make_ndf
 from microfacet.capture import Manifest
 from microfacet.errors import FormatError
@@ -359,7 +359,7 @@ def test_fill_on_disk_takes_gaps_near_the_pole_from_their_angular_neighbours():
     hx, hy = np.meshgrid(np.linspace(-0.6, 0.6, 121), np.r_[np.arange(-0.6, -0.03, 0.03), np.arange(0.06, 0.6, 0.03)])
     h = np.stack([hx.ravel(), hy.ravel(), np.sqrt(1 - hx.ravel() ** 2 - hy.ravel() ** 2)], -1)[:, None]
     value = np.where(h[..., 2] > np.cos(np.radians(15)), 1.0, 3.0)
-    filled = fill_on_disk(g, Splat(disk_stencil(h, 64), 64 * 64), value, np.ones(value.shape))[0]
+    filled = fill_on_disk(g, Splat.on_disk(h.transpose(1, 0, 2), 64), value, np.ones(value.shape))[0]
     c = g.centre_directions.reshape(-1, 3)
     gap = (np.abs(c[:, 1]) < 0.03) & (c[:, 2] > np.cos(np.radians(10)))
     assert gap.sum() > 50

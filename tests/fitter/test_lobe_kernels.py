@@ -54,11 +54,13 @@ def test_normal_equations_are_the_weighted_least_squares():
     e, _, weight = _samples(seed=2)
     rng = np.random.default_rng(3)
     n, q = e.shape[1], e.shape[0]
-    feats = rng.normal(size=(n, q, 6))
+    slopes = rng.normal(size=(n, q, 2))
+    sx, sy = slopes[..., 0], slopes[..., 1]
+    feats = np.stack([np.ones_like(sx), sx, sy, sx * sx, sy * sy, sx * sy], -1)
     cos4 = rng.uniform(0.05, 1.0, (n, q))
     e_t, w_t = e.T.copy(), weight.T.copy()
     for power in (1.0, 2.0):
-        m, b, wsum, y_min = K.lobe_normal_equations(e_t, w_t, feats, cos4, power)
+        m, b, wsum, y_min = K.lobe_normal_equations(e_t, w_t, slopes, cos4, power)
         with np.errstate(invalid="ignore", divide="ignore"):
             pos = e_t > 0
             emax = np.max(np.where(pos, e_t, 0.0), 1, keepdims=True)
