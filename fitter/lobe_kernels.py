@@ -23,13 +23,6 @@ from .jit import kernel
 
 
 @kernel(inline="always")
-def _features(sx, sy, f):
-    """The slope features [1, s_x, s_y, s_x², s_y², s_x s_y] of one sample into ``f`` (6,)
-    (:func:`fitter.prior.slope_features`)."""
-    f[0], f[1], f[2], f[3], f[4], f[5] = 1.0, sx, sy, sx * sx, sy * sy, sx * sy
-
-
-@kernel(inline="always")
 def _lobes_at(sx, sy, beta, t):
     """Σ_k 1 / max(X·β_k, 1e-9)² of texel ``t``'s lobes β (N, K, 6) at the slope (s_x, s_y)."""
     e = 0.0
@@ -106,40 +99,80 @@ def _positive_max(e):
 def lobe_normal_equations(e_t, weight_t, slopes_t, cos4_t, power):
     """The weighted least squares of one lobe (:func:`fitter.prior.fit_lobe`), per texel:
     y = (E cos⁴)^(−½) and W = weight · E cos⁴ · (E / E_max)^power over E > 0; all (N, Q),
-    slopes (N, Q, 2), whose features X (:func:`_features`) are made here: read from
-    memory, the (N, Q, 6) features of a chunk made each call memory-bound. Returns
-    Xᵀ W X (N, 6, 6), Xᵀ W y (N, 6), Σ W (N,) and the smallest y of positive weight
-    (N,; inf where none)."""
+    slopes (N, Q, 2), whose features X (:func:`fitter.prior.slope_features`) are made
+    here. Returns Xᵀ W X (N, 6, 6), Xᵀ W y (N, 6), Σ W (N,) and the smallest y of
+    positive weight (N,; inf where none). The 27 sums run over the samples in order in registers
+    (:func:`_accumulate_lobe`): summed into arrays, each waited on its own store."""
     n, q = e_t.shape
     m, b = np.zeros((n, 6, 6)), np.zeros((n, 6))
     wsum, y_min = np.zeros(n), np.full(n, np.inf)
-    f = np.empty(6)
     for t in range(n):
-        e = e_t[t]
-        emax = _positive_max(e)
-        for j in range(q):
-            ej = e[j]
-            if not ej > 0.0:
-                continue
-            ec = ej * cos4_t[t, j]
-            rel = ej / max(emax, 1e-300)
-            w = weight_t[t, j] * ec * (rel if power == 1.0 else rel ** power)
-            if w == 0.0:
-                continue
-            y = 1.0 / math.sqrt(ec)
-            wsum[t] += w
-            if w > 0.0:
-                y_min[t] = min(y_min[t], y)
-            _features(slopes_t[t, j, 0], slopes_t[t, j, 1], f)
-            for r in range(6):
-                wf = w * f[r]
-                b[t, r] += wf * y
-                for c in range(r, 6):
-                    m[t, r, c] += wf * f[c]
+        sums = _accumulate_lobe(e_t[t], weight_t[t], slopes_t[t], cos4_t[t], power)
+        k = 0
         for r in range(6):
-            for c in range(r):
-                m[t, r, c] = m[t, c, r]
+            for c in range(r, 6):
+                m[t, r, c] = m[t, c, r] = sums[k]
+                k += 1
+        for r in range(6):
+            b[t, r] = sums[21 + r]
+        wsum[t], y_min[t] = sums[27], sums[28]
     return m, b, wsum, y_min
+
+
+@kernel(inline="always")
+def _accumulate_lobe(e, weight, slopes, cos4, power):
+    """One texel's sums of :func:`lobe_normal_equations`: the upper triangle of Xᵀ W X
+    row by row (21), Xᵀ W y (6), Σ W and the smallest y, as one tuple."""
+    emax = _positive_max(e)
+    ws, ym = 0.0, np.inf
+    m00 = m01 = m02 = m03 = m04 = m05 = m11 = m12 = m13 = m14 = m15 = 0.0
+    m22 = m23 = m24 = m25 = m33 = m34 = m35 = m44 = m45 = m55 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = 0.0
+    for j in range(e.shape[0]):
+        ej = e[j]
+        if not ej > 0.0:
+            continue
+        ec = ej * cos4[j]
+        rel = ej / max(emax, 1e-300)
+        w = weight[j] * ec * (rel if power == 1.0 else rel ** power)
+        if w == 0.0:
+            continue
+        y = 1.0 / math.sqrt(ec)
+        ws += w
+        if w > 0.0:
+            ym = min(ym, y)
+        f1, f2 = slopes[j, 0], slopes[j, 1]
+        f3, f4, f5 = f1 * f1, f2 * f2, f1 * f2          # the features [1, s_x, s_y, s_x², s_y², s_x s_y]
+        w0, w1, w2, w3, w4, w5 = w * 1.0, w * f1, w * f2, w * f3, w * f4, w * f5
+        b0 += w0 * y
+        b1 += w1 * y
+        b2 += w2 * y
+        b3 += w3 * y
+        b4 += w4 * y
+        b5 += w5 * y
+        m00 += w0 * 1.0
+        m01 += w0 * f1
+        m02 += w0 * f2
+        m03 += w0 * f3
+        m04 += w0 * f4
+        m05 += w0 * f5
+        m11 += w1 * f1
+        m12 += w1 * f2
+        m13 += w1 * f3
+        m14 += w1 * f4
+        m15 += w1 * f5
+        m22 += w2 * f2
+        m23 += w2 * f3
+        m24 += w2 * f4
+        m25 += w2 * f5
+        m33 += w3 * f3
+        m34 += w3 * f4
+        m35 += w3 * f5
+        m44 += w4 * f4
+        m45 += w4 * f5
+        m55 += w5 * f5
+    return (m00, m01, m02, m03, m04, m05, m11, m12, m13, m14, m15, m22, m23, m24, m25, m33, m34, m35, m44,
+            m45, m55, b0, b1, b2, b3, b4, b5, ws, ym)
 
 
 @kernel(inline="always")
@@ -190,3 +223,73 @@ def relative_change(tables, previous):
             den += previous[t, b] * previous[t, b]
         total += math.sqrt(num) / max(math.sqrt(den), 1e-30)
     return total / n
+
+
+@kernel
+def _block_sum(a, lo, n):
+    """Σ a[lo:lo + n], n ≤ 128, as numpy sums a block: eight partial sums (n ≥ 8)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r = a[lo:lo + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for k in range(8):
+            r[k] += a[lo + i + k]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    for k in range(i, n):
+        res += a[lo + k]
+    return res
+
+
+@kernel
+def _pairwise_sum(a, n):
+    """Σ a[:n] in numpy's pairwise order (blocks of at most 128, halves above: the left
+    half n/2 rounded down to a multiple of 8), so that a row's sum is ``numpy.sum``'s.
+    The halving is walked with an explicit stack: numba's disk cache does not keep a
+    recursive function safely."""
+    lo_s, n_s, left_s = np.empty(64, np.int64), np.empty(64, np.int64), np.empty(64)
+    stage = np.zeros(64, np.int64)           # 0: split, 1: left half done, 2: both done
+    lo_s[0], n_s[0], top, value = 0, n, 0, 0.0
+    while top >= 0:
+        lo, m = lo_s[top], n_s[top]
+        if m <= 128:
+            value = _block_sum(a, lo, m)
+            top -= 1
+        else:
+            half = m // 2 - (m // 2) % 8
+            if stage[top] == 0:
+                stage[top] = 1
+                top += 1
+                lo_s[top], n_s[top], stage[top] = lo, half, 0
+                continue
+            if stage[top] == 1:
+                left_s[top], stage[top] = value, 2
+                top += 1
+                lo_s[top], n_s[top], stage[top] = lo + half, m - half, 0
+                continue
+            value = left_s[top] + value
+            top -= 1
+    return value
+
+
+@kernel
+def completed_tables(tables, base, region):
+    """:meth:`fitter.partial.PartialNDFFit._completed` per texel (N, M arrays): ``tables``
+    in ``region``, elsewhere ``base`` scaled by s = Σ_region tables·base / Σ_region base²
+    (sums in numpy's order: the values are its form's)."""
+    n, m = tables.shape
+    out = np.empty((n, m))
+    tb, bb = np.empty(m), np.empty(m)
+    for t in range(n):
+        for b in range(m):
+            inside = region[t, b]
+            tb[b] = tables[t, b] * base[t, b] if inside else 0.0
+            bb[b] = base[t, b] * base[t, b] if inside else 0.0
+        scale = (0.0 + _pairwise_sum(tb, m)) / max(0.0 + _pairwise_sum(bb, m), 1e-300)
+        for b in range(m):
+            out[t, b] = tables[t, b] if region[t, b] else scale * base[t, b]
+    return out

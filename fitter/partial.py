@@ -418,10 +418,7 @@ class PartialNDFFit:
         scaled to the re-fitted observed bins by least squares over the observed region."""
         if c.base is None:
             return tables
-        r, base = c.region, c.base
-        scale = np.sum(np.where(r, tables * base, 0.0), 1) / np.maximum(
-            np.sum(np.where(r, base * base, 0.0), 1), 1e-300)
-        return np.where(r, tables, scale[:, None] * base)
+        return lobe_kernels.completed_tables(np.ascontiguousarray(tables, np.float64), c.base, c.region)
 
     def _tabulate(self, c: ChunkInputs, e, lobe: LobeFit, with_ratio: bool = True):
         """Table of k_s D: prior × push-pulled ratio (1 without ``with_ratio``) in the observed
