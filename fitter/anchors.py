@@ -134,7 +134,8 @@ def follower_start(s: TexelSamples, c: ChunkInputs, anchor: Round, anchor_low, n
                                    ggx_start=ggx_start(lobe, eta))
     counts = None if st.counts is None else st.counts[near]
     tables = anchor.tables[near]
-    return Start(eta, counts, ggx, hold, diffuse, tables, lobe, tables)
+    return Start(eta, counts, ggx, hold, diffuse, tables, lobe, tables,
+                 sigma=c.sigma(anchor.tables, rows=near))      # one GEMM row per anchor, not per follower
 
 
 def ggx_start(lobe: LobeFit, eta):

@@ -51,6 +51,7 @@ class Start:
     tables: np.ndarray | None       # (N, size) σ's tables; None: σ = 1 (docs/method.md §5.4)
     lobe: LobeFit | None            # warm start of the prior; None: cold start
     previous: np.ndarray | None     # (N, size) D of the iteration before; None in round 0
+    sigma: tuple | None = None      # σ(i), σ(o) of ``tables`` where already made (followers)
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ numpy's error model: a float division by zero gives ±inf or NaN, as numpy's doe
 instead of a test and a Python exception per division. Those tests kept numba from
 vectorising the kernels' loops (the GGX lobe of :mod:`fitter.baseline_kernels` ran 4.5
 times as long with them); the kernels guard their divisions themselves, and the results
-are the same to the bit (docs/benchmarks.md, "Compiled kernels").
+are the same to the bit (docs/benchmarks.md, "Compiled kernels, bit for bit").
 """
 from __future__ import annotations
 

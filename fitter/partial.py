@@ -338,8 +338,9 @@ class PartialNDFFit:
         tables, lobe, diffuse, previous = start.tables, start.lobe, start.diffuse, start.previous
         fres = fresnel_at_samples(c.cos_d, start.eta)                      # η is held
         changes = []
-        for _ in range(self.max_iter):
-            sigma = (np.ones((q, n)), np.ones((1, n))) if tables is None else c.sigma(tables)
+        for it in range(self.max_iter):
+            sigma = ((np.ones((q, n)), np.ones((1, n))) if tables is None else
+                     start.sigma if it == 0 and start.sigma is not None else c.sigma(tables))
             spec, y, p = _specular(c, diffuse, *sigma)
             e = p / fres                                                    # k_s D at the samples
             lobe = self._prior(c, e, lobe, start.counts)

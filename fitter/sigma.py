@@ -47,9 +47,13 @@ class SigmaLookup:
         used = stencil_kernels.used_cells(self.idx, sigma_grid.size)   # idx now names places in `used`
         self.S = _sigma_matrix(grid, sigma_grid)[used]                # (U, size)
 
-    def __call__(self, tables):
+    def __call__(self, tables, rows=None):
         """σ(i) (Q, N) and σ(o) ((1, N) for one view, (Q, N) per sample) for flat
-        tables (N, size)."""
-        cells = tables.astype(np.float32) @ self.S.T                  # (N, U)
+        tables (N, size); or, with ``rows`` (N,), for texel t the table ``tables[rows[t]]``
+        (M, size): the GEMM then runs over the M distinct tables only (a row of the
+        product does not depend on the other rows: the same values, which
+        tests/fitter/test_compiled_kernels.py checks of this BLAS)."""
+        cells = tables.astype(np.float32) @ self.S.T                  # (N or M, U)
+        cells = cells if rows is None else cells[rows]
         s = transposed(gather(self.idx, self.w, cells))               # the bilinear lookup
         return s[:self.q], s[self.q:]

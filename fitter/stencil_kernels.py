@@ -6,10 +6,10 @@ raster of push-pull, the bins the samples touch and the observed region's raster
 Each is written texel-major, (N, M, 4), as the kernels of :mod:`fitter.splat_kernels`
 take it, in one pass from texel-major inputs. Built with numpy, each stencil was four
 (M, N) arrays, stacked and transposed to that layout: those copies, at 2048 texels ×
-400 samples, cost more than the arithmetic (docs/benchmarks.md, "Compiled kernels").
-The arithmetic is that of the numpy forms (:func:`microfacet.ops.bilinear_stencil`,
-:func:`fitter.splat.disk_stencil`, :func:`fitter.splat.observed_region`), and the
-tests compare them element by element, so the stencils are the same to the bit.
+400 samples, cost more than the arithmetic (docs/benchmarks.md, "Compiled kernels, bit
+for bit"). The grid stencil is :func:`microfacet.ops.bilinear_stencil` (the renderer's
+lookup) to the bit; tests/fitter/test_compiled_kernels.py checks each against a numpy
+form.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The compiled kernels of the chunk's inputs, the fill, the held-out choice, the diffuse
 medians and the GGX fit against the numpy forms they replace (docs/benchmarks.md,
-"Compiled kernels"): each must give what its numpy form gives, to the bit, on inputs
+"Compiled kernels, bit for bit"): each must give what its numpy form gives, to the bit, on inputs
 with the awkward cases (invalid samples, empty texels, odd rasters)."""
 import numpy as np
 import pytest
@@ -199,3 +199,14 @@ def test_lobes_at_common_directions_are_the_lobes_at_samples():
         ratio, region = rng.random(shared.shape), rng.random(shared.shape) < 0.5
         np.testing.assert_array_equal(lobe.times_ratio(feats, cos4, ratio, region),
                                       np.maximum(np.where(region & (ratio > 0), shared * ratio, shared), 0.0))
+
+
+def test_sigma_of_repeated_tables_is_that_of_their_distinct_rows():
+    """A follower's first σ is looked up from its anchor's table, one GEMM row per anchor
+    (fitter.anchors.follower_start): the same values as the GEMM over every texel's copy."""
+    rng = np.random.default_rng(11)
+    wi, wo = _directions(rng, (60, 40)), _directions(rng, (40,))
+    look = SigmaLookup(DEFAULT_GRID, wi, wo)
+    tables, rows = rng.random((7, DEFAULT_GRID.size)) ** 4, rng.integers(0, 7, 40)
+    for a, b in zip(look(tables, rows=rows), look(tables[rows])):
+        np.testing.assert_array_equal(a, b)
