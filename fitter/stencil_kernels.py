@@ -21,6 +21,17 @@ from .jit import kernel
 
 
 
+@kernel(inline="always")
+def _corners(idx, w, a, b, r0, r1, j0, j1, t, s):
+    """Sample (a, b)'s four cells (rows r0, r1 × columns j0, j1, flat) and their bilinear
+    weights at the fractions t (between the rows) and s (between the columns)."""
+    idx[a, b, 0], idx[a, b, 1], idx[a, b, 2], idx[a, b, 3] = r0 + j0, r0 + j1, r1 + j0, r1 + j1
+    w[a, b, 0] = (1.0 - t) * (1.0 - s)
+    w[a, b, 1] = (1.0 - t) * s
+    w[a, b, 2] = t * (1.0 - s)
+    w[a, b, 3] = t * s
+
+
 @kernel
 def grid_stencil(fu, fv, n_theta, n_phi, idx, w):
     """:func:`microfacet.ops.bilinear_stencil` of continuous grid coordinates ``fu``,
@@ -38,19 +49,14 @@ def grid_stencil(fu, fv, n_theta, n_phi, idx, w):
             if j0 < 0:
                 j0 += n_phi
             j1 = j0 + 1 - n_phi if j0 + 1 >= n_phi else j0 + 1
-            r0 = i0 * n_phi
-            r1 = r0 + n_phi
-            idx[a, b, 0], idx[a, b, 1], idx[a, b, 2], idx[a, b, 3] = r0 + j0, r0 + j1, r1 + j0, r1 + j1
-            w[a, b, 0] = (1.0 - t) * (1.0 - s)
-            w[a, b, 1] = (1.0 - t) * s
-            w[a, b, 2] = t * (1.0 - s)
-            w[a, b, 3] = t * s
+            _corners(idx, w, a, b, i0 * n_phi, i0 * n_phi + n_phi, j0, j1, t, s)
 
 
 @kernel
 def disk_stencil(h_t, raster, idx, w):
-    """:func:`fitter.splat.disk_stencil` of unit vectors ``h_t`` (N, M, 3) on the raster ×
-    raster cell centres over the projected disk into ``idx``, ``w`` (N, M, 4)."""
+    """The bilinear stencil of unit vectors ``h_t`` (N, M, 3) on the raster × raster cell
+    centres over the projected disk (h_x, h_y) ∈ [−1, 1]², clamped at its edges, into
+    ``idx``, ``w`` (N, M, 4) (:meth:`fitter.splat.Splat.on_disk`)."""
     n, m = h_t.shape[0], h_t.shape[1]
     half = 0.5 * raster
     for a in range(n):
@@ -58,13 +64,7 @@ def disk_stencil(h_t, raster, idx, w):
             x = min(max((h_t[a, b, 0] + 1.0) * half - 0.5, 0.0), raster - 1.0)
             y = min(max((h_t[a, b, 1] + 1.0) * half - 0.5, 0.0), raster - 1.0)
             cx, cy = min(int(math.floor(x)), raster - 2), min(int(math.floor(y)), raster - 2)
-            fx, fy = x - cx, y - cy
-            c = cy * raster + cx
-            idx[a, b, 0], idx[a, b, 1], idx[a, b, 2], idx[a, b, 3] = c, c + 1, c + raster, c + raster + 1
-            w[a, b, 0] = (1 - fy) * (1 - fx)
-            w[a, b, 1] = (1 - fy) * fx
-            w[a, b, 2] = fy * (1 - fx)
-            w[a, b, 3] = fy * fx
+            _corners(idx, w, a, b, cy * raster, cy * raster + raster, cx, cx + 1, y - cy, x - cx)
 
 
 @kernel
