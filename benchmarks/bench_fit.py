@@ -10,7 +10,7 @@ chunk does the same work, independently of the others.
     .venv/bin/python benchmarks/bench_fit.py [--sizes 128 800] [--lights 20 20]
                                              [--malloc keep|default] [--compare-malloc]
                                              [--compare-jobs N [--jobs-size 64]]
-                                             [--baseline-commit COMMIT]
+                                             [--baseline-commit COMMIT [--rounds R]]
 
 ``--anchor-stride S`` is the fit's (``fit-material fit --anchor-stride``, by default its
 default; :mod:`fitter.anchors`). The timed texels are spread over the sample, so a texel's
@@ -33,7 +33,11 @@ generated (saved to a file; :func:`time_fit` uses only what both commits have:
 ``TexelSamples`` and ``PartialNDFFit(chunk, lobes).fit``). Both fits run in a fresh
 process each, after a warm-up fit of 16 texels (compiled kernels loaded), and the table
 gives both rows, the ratio of samples/s and the largest relative differences of the
-two fits' tables, k_s, albedo and η.
+two fits' tables, k_s, albedo and η. ``--rounds R`` runs both fits R times, interleaved
+(this tree, COMMIT, this tree, …), and compares the best rate of each, printing every
+round's ratio too: this machine's host takes a varying share of its CPU (a fit can run
+at half speed for a while), and a slow spell then hits one fit of a round, not the
+best of either.
 """
 from __future__ import annotations
 
@@ -188,7 +192,7 @@ def fit_saved_samples(samples_path, out_path, chunk, lobes, anchor_stride) -> No
     fitted arrays to ``out_path``, one JSON line of timings to stdout."""
     r, fit = time_fit(_load_samples(samples_path), chunk, lobes, anchor_stride, warm_up=True)
     np.savez(out_path, **{k: np.asarray(getattr(fit, k)) for k in COMPARED})
-    print(json.dumps(r), flush=True)
+    print(json.dumps(dict(r, rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)), flush=True)
 
 
 def _fit_in(tree: Path, samples_path, out_path, chunk, lobes, anchor_stride, malloc) -> dict:
@@ -208,8 +212,9 @@ def _relative_differences(a, b):
     return float(d.max()), float(np.median(d))
 
 
-def compare_commit(commit, sizes, lights, chunk, max_chunks, lobes, ndf, anchor_stride, malloc) -> None:
-    """This tree's fit and that of ``commit`` (a temporary worktree), on the same samples."""
+def compare_commit(commit, sizes, lights, chunk, max_chunks, lobes, ndf, anchor_stride, malloc, rounds=1) -> None:
+    """This tree's fit and that of ``commit`` (a temporary worktree), on the same samples;
+    ``rounds`` times each, interleaved, the best rate of each compared."""
     root = Path(__file__).resolve().parents[1]
     sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", commit], check=True,
                          capture_output=True, text=True).stdout.strip()
@@ -225,15 +230,22 @@ def compare_commit(commit, sizes, lights, chunk, max_chunks, lobes, ndf, anchor_
                 samples = bench_samples(size, lights, chunk, max_chunks, ndf)
                 path = Path(tmp) / "samples.npz"
                 _save_samples(samples, path)
-                rows = {}
-                for label, tree in (("this tree", root), (sha, old)):
-                    r = _fit_in(tree, path, Path(tmp) / f"{label.replace(' ', '_')}.npz", chunk, lobes, anchor_stride,
-                                malloc)
-                    rows[label] = r = dict(r, size=size, lights=int(np.prod(lights)), eta_total_s=size * size / r["rate"],
-                                           rss_mib=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
-                    print(f"{label:>10} " + _row(r), flush=True)
-                print(f"{size}x{size}: samples/s this tree / {sha} = "
-                      f"×{rows['this tree']['samples_rate'] / rows[sha]['samples_rate']:.2f}")
+                rows, ratios = {}, []
+                for _ in range(rounds):           # interleaved, so that a slow spell of the host hits both
+                    this_round = {}
+                    for label, tree in (("this tree", root), (sha, old)):
+                        r = _fit_in(tree, path, Path(tmp) / f"{label.replace(' ', '_')}.npz", chunk, lobes,
+                                    anchor_stride, malloc)
+                        this_round[label] = r = dict(r, size=size, lights=int(np.prod(lights)),
+                                                     eta_total_s=size * size / r["rate"])   # rss_mib: the child's own
+                        print(f"{label:>10} " + _row(r), flush=True)
+                        if label not in rows or r["rate"] > rows[label]["rate"]:
+                            rows[label] = r
+                    ratios.append(this_round["this tree"]["samples_rate"] / this_round[sha]["samples_rate"])
+                best = rows["this tree"]["samples_rate"] / rows[sha]["samples_rate"]
+                print(f"{size}x{size}: samples/s this tree / {sha} = ×{best:.2f}"
+                      + (f" (the best of {rounds} interleaved rounds each; round by round "
+                         + ", ".join(f"×{x:.2f}" for x in ratios) + ")" if rounds > 1 else ""))
                 with np.load(Path(tmp) / "this_tree.npz") as new, np.load(Path(tmp) / f"{sha}.npz") as ref:
                     diffs = ", ".join("{} {:.2g} (median {:.2g})".format(k.rstrip("_"), *_relative_differences(new[k], ref[k]))
                                       for k in COMPARED)
@@ -263,6 +275,8 @@ def main():
     ap.add_argument("--jobs-size", type=int, default=64, help="texels per side for --compare-jobs")
     ap.add_argument("--baseline-commit", metavar="COMMIT",
                     help="also time the fit at COMMIT (a temporary worktree) on the same samples")
+    ap.add_argument("--rounds", type=int, default=1, metavar="R",
+                    help="with --baseline-commit: R interleaved rounds of both fits, the best of each compared")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--fit-saved", nargs=2, metavar=("SAMPLES", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -275,7 +289,7 @@ def main():
         return fit_saved_samples(*a.fit_saved, a.chunk, a.lobes, a.anchor_stride)
     if a.baseline_commit:
         return compare_commit(a.baseline_commit, a.sizes, tuple(a.lights), a.chunk, a.max_chunks, a.lobes,
-                              a.ndf, a.anchor_stride, a.malloc)
+                              a.ndf, a.anchor_stride, a.malloc, a.rounds)
     if a.compare_jobs:
         return compare_jobs(a.jobs_size, tuple(a.lights), a.chunk, a.compare_jobs, a.lobes, a.ndf)
     if a.compare_malloc:
