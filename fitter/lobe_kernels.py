@@ -21,7 +21,6 @@ import numpy as np
 from .jit import kernel
 
 
-
 @kernel(inline="always")
 def _lobes_at(sx, sy, beta, t):
     """Σ_k 1 / max(X·β_k, 1e-9)² of texel ``t``'s lobes β (N, K, 6) at the slope (s_x, s_y)."""
@@ -101,8 +100,8 @@ def lobe_normal_equations(e_t, weight_t, slopes_t, cos4_t, power):
     y = (E cos⁴)^(−½) and W = weight · E cos⁴ · (E / E_max)^power over E > 0; all (N, Q),
     slopes (N, Q, 2), whose features X (:func:`fitter.prior.slope_features`) are made
     here. Returns Xᵀ W X (N, 6, 6), Xᵀ W y (N, 6), Σ W (N,) and the smallest y of
-    positive weight (N,; inf where none). The 27 sums run over the samples in order in registers
-    (:func:`_accumulate_lobe`): summed into arrays, each waited on its own store."""
+    positive weight (N,; inf where none). The 27 sums run over the samples in order, in
+    registers (:func:`_accumulate_lobe`): summed into arrays, each waited on its own store."""
     n, q = e_t.shape
     m, b = np.zeros((n, 6, 6)), np.zeros((n, 6))
     wsum, y_min = np.zeros(n), np.full(n, np.inf)

@@ -39,8 +39,8 @@ from microfacet.grid import DEFAULT_GRID, NDFGrid
 from microfacet.radiometry import unit
 
 from . import lobe_kernels
-from .baseline_kernels import fresnel_at_samples
 from .anchors import check_stride, fit_anchored
+from .baseline_kernels import fresnel_at_samples
 from .chunk_state import ChunkInputs, Round, Start, per_texel_options
 from .diffuse import hold_broad, initial_diffuse, prior_diffuse, specular_chroma, specular_part
 from .eta_search import ETA_TOLERANCE, eta_candidates, prior_misfits, search_eta

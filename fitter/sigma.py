@@ -51,8 +51,9 @@ class SigmaLookup:
         """σ(i) (Q, N) and σ(o) ((1, N) for one view, (Q, N) per sample) for flat
         tables (N, size); or, with ``rows`` (N,), for texel t the table ``tables[rows[t]]``
         (M, size): the GEMM then runs over the M distinct tables only (a row of the
-        product does not depend on the other rows: the same values, which
-        tests/fitter/test_compiled_kernels.py checks of this BLAS)."""
+        product does not depend on the other rows, up to the float32 rounding of the
+        BLAS kernel it picks for M rows, which tests/fitter/test_compiled_kernels.py
+        bounds)."""
         cells = tables.astype(np.float32) @ self.S.T                  # (N or M, U)
         cells = cells if rows is None else cells[rows]
         s = transposed(gather(self.idx, self.w, cells))               # the bilinear lookup

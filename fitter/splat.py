@@ -66,17 +66,13 @@ class Splat:
 
     def touched(self, use):
         """(N, size) bool: the cells where a splat of the samples ``use`` (Q, N) bool
-        holds weight (``self.weights(use) > 0``)."""
+        holds weight (where the summed weights of :meth:`__call__` are > 0)."""
         return stencils.touched(self.idx, self.w, np.ascontiguousarray(use.T), self.size)
 
     def __call__(self, values, weights):
         """Weighted means (0 where no weight) and summed weights, both (N, size)."""
         return kernels.splat_sums(self.idx, self.w, kernels.texel_major(values), kernels.texel_major(weights),
                                   self.size)
-
-    def weights(self, weights):
-        """The summed weights alone (N, size), as :meth:`__call__` returns them."""
-        return kernels.splat_weights(self.idx, self.w, kernels.texel_major(weights), self.size)
 
     def gather(self, tables):
         """The adjoint of splatting: flat tables (N, size) interpolated bilinearly at the
@@ -165,12 +161,6 @@ def held_out_table_errors(grid: NDFGrid, splat: Splat, splat_disk: Splat, values
 
 
 # -- the observed region -------------------------------------------------------------------
-def _disk_cells(h, raster: int):
-    """Cell index of unit vectors (..., 3) in a raster × raster grid over (h_x, h_y)."""
-    ij = np.clip(np.floor((h[..., :2] + 1.0) * (0.5 * raster)).astype(np.int64), 0, raster - 1)
-    return ij[..., 1] * raster + ij[..., 0]
-
-
 def observed_region(grid: NDFGrid, h_t, use, raster: int = 32, close: int = 1):
     """(N, grid.size) bool: bins inside the region covered by the samples ``use`` (Q, N)
     at half vectors ``h_t`` (N, Q, 3, texel-major): the morphological closing (radius
@@ -178,5 +168,5 @@ def observed_region(grid: NDFGrid, h_t, use, raster: int = 32, close: int = 1):
     (:func:`fitter.stencil_kernels.occupied_raster`)."""
     closed = stencils.occupied_raster(np.ascontiguousarray(h_t, np.float64), np.ascontiguousarray(use.T),
                                       raster, close)
-    bin_cells = _disk_cells(grid.centre_directions.reshape(-1, 3), raster)
+    bin_cells = stencils.disk_cells(grid.centre_directions.reshape(-1, 3), raster)
     return np.ascontiguousarray(closed[:, bin_cells])   # as the kernels take it

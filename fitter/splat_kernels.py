@@ -18,7 +18,6 @@ import numpy as np
 
 from .jit import kernel
 
-
 #: Tile edge of :func:`transposed`: both tiles' rows stay in the L1 cache.
 _TILE = 64
 
@@ -71,19 +70,6 @@ def splat_sums(idx, w, values, weights, size):
             if den[t, c] > 0.0:
                 mean[t, c] = num[c] / max(den[t, c], 1e-300)
     return mean, den
-
-
-@kernel
-def splat_weights(idx, w, weights, size):
-    """The summed weights (N, size) alone."""
-    n = idx.shape[0]
-    den = np.zeros((n, size))
-    for t in range(n):
-        for q in range(idx.shape[1]):
-            wq = weights[t, q]
-            for k in range(4):
-                den[t, idx[t, q, k]] += w[t, q, k] * wq
-    return den
 
 
 @kernel
@@ -169,7 +155,7 @@ def _push(v, w, coarse, rows):
 # The same two steps where the finer level's sides are even (every level of a
 # power-of-two raster, as FILL_RASTER is): no edge is odd, so the loops need no bounds
 # tests or per-cell parity, and they run 2-5 times as fast. Same arithmetic in the same
-# order, so the same float32 results (tests/fitter/test_splat_kernels.py).
+# order, so the same float32 results (tests/fitter/test_compiled_kernels.py).
 @kernel
 def _pull_even(vw, w, cvw, cw):
     """:func:`_pull` of an even-sided level."""
@@ -211,20 +197,25 @@ def _push_even(v, w, coarse, rows):
         _blend(vi, wi, nb - 1, q * row[mb - 1] + h * row[mb - 1])
 
 
+@kernel(inline="always")
+def _even(a):
+    return a.shape[0] % 2 == 0 and a.shape[1] % 2 == 0
+
+
 @kernel
 def _push_pull_levels(vws, ws, vs, rows):
     """Push-pull of the raster in ``vws[0]``, ``ws[0]`` (premultiplied values, weights):
     the filled values in ``vs[0]``."""
     top = len(vws) - 1
     for k in range(1, top + 1):
-        if vws[k - 1].shape[0] % 2 == 0 and vws[k - 1].shape[1] % 2 == 0:
+        if _even(vws[k - 1]):
             _pull_even(vws[k - 1], ws[k - 1], vws[k], ws[k])
         else:
             _pull(vws[k - 1], ws[k - 1], vws[k], ws[k])
     _unpremultiply(vws[top], ws[top], vs[top])
     for k in range(top - 1, -1, -1):
         _unpremultiply(vws[k], ws[k], vs[k])
-        if vs[k].shape[0] % 2 == 0 and vs[k].shape[1] % 2 == 0:
+        if _even(vs[k]):
             _push_even(vs[k], ws[k], vs[k + 1], rows[k])
         else:
             _push(vs[k], ws[k], vs[k + 1], rows[k])

@@ -20,7 +20,6 @@ import numpy as np
 from .jit import kernel
 
 
-
 @kernel(inline="always")
 def _corners(idx, w, a, b, r0, r1, j0, j1, t, s):
     """Sample (a, b)'s four cells (rows r0, r1 × columns j0, j1, flat) and their bilinear
@@ -99,6 +98,24 @@ def used_cells(idx, size):
     return used
 
 
+@kernel(inline="always")
+def _disk_cell(hx, hy, raster):
+    """The flat cell (row h_y, column h_x) of a unit vector in the raster × raster grid
+    over the projected disk (h_x, h_y) ∈ [−1, 1]², edges clamped."""
+    i = min(max(int(math.floor((hx + 1.0) * (0.5 * raster))), 0), raster - 1)
+    j = min(max(int(math.floor((hy + 1.0) * (0.5 * raster))), 0), raster - 1)
+    return j * raster + i
+
+
+@kernel
+def disk_cells(h, raster):
+    """:func:`_disk_cell` of unit vectors ``h`` (M, 3): (M,) flat cells."""
+    out = np.empty(h.shape[0], np.int64)
+    for k in range(h.shape[0]):
+        out[k] = _disk_cell(h[k, 0], h[k, 1], raster)
+    return out
+
+
 @kernel
 def occupied_raster(h_t, use_t, raster, close):
     """:func:`fitter.splat.observed_region`'s raster: (N, raster²) bool, the morphological
@@ -108,13 +125,12 @@ def occupied_raster(h_t, use_t, raster, close):
     out = np.zeros((n, raster * raster), np.bool_)
     occ = np.zeros((raster, raster), np.bool_)
     grown = np.zeros((raster, raster), np.bool_)
+    flat = occ.reshape(raster * raster)
     for a in range(n):
         occ[:] = False
         for b in range(m):
             if use_t[a, b]:
-                i = min(max(int(math.floor((h_t[a, b, 0] + 1.0) * (0.5 * raster))), 0), raster - 1)
-                j = min(max(int(math.floor((h_t[a, b, 1] + 1.0) * (0.5 * raster))), 0), raster - 1)
-                occ[j, i] = True
+                flat[_disk_cell(h_t[a, b, 0], h_t[a, b, 1], raster)] = True
         if close:
             _dilate(occ, grown, close, True)            # dilation of the cells
             _dilate(grown, occ, close, False)           # erosion: dilation of the empty ones

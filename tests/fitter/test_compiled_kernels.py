@@ -63,7 +63,7 @@ def test_disk_stencil_interpolates_linear_functions_inside_the_raster():
 def test_touched_cells_are_where_a_splat_holds_weight():
     rng, h, valid = _chunk(2)
     splat = Splat.on_grid(DEFAULT_GRID, np.ascontiguousarray(h.transpose(1, 0, 2)))
-    weights = splat_kernels.splat_weights(splat.idx, splat.w, np.ascontiguousarray(valid.T, np.float64), splat.size)
+    _, weights = splat(valid.astype(np.float64), valid.astype(np.float64))
     np.testing.assert_array_equal(splat.touched(valid), weights > 0)
     assert not splat.touched(valid)[5].any()
 
@@ -203,10 +203,13 @@ def test_lobes_at_common_directions_are_the_lobes_at_samples():
 
 def test_sigma_of_repeated_tables_is_that_of_their_distinct_rows():
     """A follower's first σ is looked up from its anchor's table, one GEMM row per anchor
-    (fitter.anchors.follower_start): the same values as the GEMM over every texel's copy."""
+    (fitter.anchors.follower_start): the values of the GEMM over every texel's copy, to
+    float32 rounding. Not to the bit: a BLAS may take another kernel for a GEMM of 7 rows
+    than for one of 40 (OpenBLAS 0.3.31's Haswell kernels differ by ≤ 3.1e-7 relative),
+    so the bound is √K ε₃₂ of the 3072-term sums, and a wrong row would be off by O(1)."""
     rng = np.random.default_rng(11)
     wi, wo = _directions(rng, (60, 40)), _directions(rng, (40,))
     look = SigmaLookup(DEFAULT_GRID, wi, wo)
     tables, rows = rng.random((7, DEFAULT_GRID.size)) ** 4, rng.integers(0, 7, 40)
     for a, b in zip(look(tables, rows=rows), look(tables[rows])):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, b, rtol=np.sqrt(DEFAULT_GRID.size) * np.finfo(np.float32).eps)

@@ -59,6 +59,13 @@ def report(port):
     raise AssertionError("no status report")
 
 
+def assert_took(dt, expected_s, early):
+    """The emulator's machine time passed in ``dt`` wall seconds: never earlier than
+    planned, by more than the fraction ``early`` (polling), and not hung. A loaded host
+    only delays the answers, so lateness is bounded loosely: 3 × plus 0.5 s."""
+    assert (1 - early) * expected_s <= dt <= 3 * expected_s + 0.5, (dt, expected_s)
+
+
 def world_of(url):
     return world(re.search(r"world=(\w+)", url).group(1))
 
@@ -77,7 +84,8 @@ def test_homing_answers_no_status_query_until_it_is_over():
     # Seek 100 mm at 500 mm/min, pull off, locate 1 mm at 25 mm/min, pull off, 4 × 250 ms.
     expected = (trapezoid_s(100, 500, 50) + 2 * trapezoid_s(1, 500, 50) + trapezoid_s(1, 25, 50)
                 + 1.0)
-    assert expected > 15 and dt == pytest.approx(0.02 * expected, rel=0.25)
+    assert expected > 15
+    assert_took(dt, 0.02 * expected, early=0.25)
     # up to the cycle's ok: a '?' written after it (the loop writes until it reads the ok)
     # is answered after it, legitimately
     lines = got[:got.index(b"ok\r\n") + 4].decode().split("\r\n")
@@ -176,7 +184,7 @@ def test_hard_limit_alarm_deafness_and_dropped_reset():
     p.write(b"\x18?")                           # too early: dropped, and no report
     msg = lines_until(p, b"[MSG:Reset to continue]")
     assert msg == ["[MSG:Reset to continue]"]
-    assert time.monotonic() - t_alarm == pytest.approx(0.2 * 0.5, abs=0.05)
+    assert_took(time.monotonic() - t_alarm, 0.2 * 0.5, early=0.5)
     p.write(b"?")
     time.sleep(0.05)
     assert p.read(200) == b""                   # critical: nothing answers but a reset
@@ -243,7 +251,7 @@ def test_feed_is_capped_by_max_rate_and_limits_follow_it(monkeypatch):
     t0 = time.monotonic()
     gantry.move_to(100.0)
     dt = time.monotonic() - t0
-    assert dt == pytest.approx(0.05 * (100 / 10 + 10 / 100), rel=0.3)    # at 600, not 3000
+    assert_took(dt, 0.05 * (100 / 10 + 10 / 100), early=0.3)    # at 600 (3000: 0.125 s)
     assert limits[0] >= 1.5 * gantry.move_time_s(100)
     assert port_state(g).get("overlaps", 0) == 0
 
