@@ -8,10 +8,12 @@ reused by later runs; ``--pixels-per-texel`` sets the image size (1.25: about
 1000 × 720 px at 800², 8.6 MB per EXR).
 
     .venv/bin/python benchmarks/bench_e2e.py [--size 800] [--lights 20 20] [--jobs 2] [--lobes auto] [--anchor-stride 4]
-                                             [--workdir /tmp/bench_e2e] [--pixels-per-texel 1.25]
+                                             [--workdir /tmp/bench_e2e] [--pixels-per-texel 1.25] [--keep-work]
 
 ``--lobes`` is the fit's prior (``fit --lobes``; "auto", the CLI's default, or 1 or 2);
-``--anchor-stride`` its anchors (``fit --anchor-stride``, by default the CLI's).
+``--anchor-stride`` its anchors (``fit --anchor-stride``, by default the CLI's);
+``--keep-work`` keeps the work folder (``WORKDIR/work``: the checkpoints of every stage,
+synthesis's tables) for profiling a stage's chunk afterwards.
 
 Memory is sampled every second as the summed resident set of this process and all its
 descendants (the Dask workers), so a peak between two samples can be missed.
@@ -85,6 +87,7 @@ def main():
     ap.add_argument("--lobes", default="auto", type=lambda v: v if v == "auto" else int(v))
     ap.add_argument("--anchor-stride", type=int, default=ANCHOR_STRIDE,
                     help="fit --anchor-stride (its default; 1: every texel in full)")
+    ap.add_argument("--keep-work", action="store_true", help="keep WORKDIR/work after the fit")
     args = ap.parse_args()
     keep_freed_memory()           # as fit-material does (fitter.heap); its workers follow
     root = Path(args.workdir)
@@ -95,7 +98,8 @@ def main():
     t = time.perf_counter()
     with PeakMemory() as mem:
         r = fit_capture(capture, root / "material", work=root / "work", jobs=args.jobs, lobes=args.lobes,
-                        anchor_stride=args.anchor_stride, progress=True, restart=True)
+                        anchor_stride=args.anchor_stride, progress=True, restart=True,
+                        keep_work=args.keep_work)
     wall = time.perf_counter() - t
     n = args.size * args.size
     print(f"| texels | images | jobs | wall min | texels/s | samples/s | peak GB (all processes) | stages |")

@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from microfacet.grid import NDFGrid
 from microfacet.streaming import read_rows
 
+from .rotation_kernels import add_rows, rotate_rows
 from .synthesis_accel import band_sums, chunk_ranges, cluster_representatives, unit_descriptors
 from .synthesis_match import (ExampleSpectra, TargetSpectra, Turnable, correlations_paired,
                               integer_distances, refine_rotation, shape_features)
@@ -94,8 +95,8 @@ def to_dictionary(grid: NDFGrid, tables, *, n_atoms: int = 8, seed: int = 0,
         sh = np.argmin(dist, axis=0)
         angle, _, _ = refine_rotation(g, known, ref_turn_g, ref_turn_m, sh, 1.0, 0, rows=idx)
         rotation[a:b] = angle
-        back = grid.normalise(grid.rotate(d, -angle))
-        np.add.at(canonical, idx, back)
+        back = grid.normalise(rotate_rows(d, -angle))       # NDFGrid.rotate, compiled
+        add_rows(canonical, idx, back)
         counts += np.bincount(idx, minlength=len(ref_idx))
     canonical = grid.normalise(canonical / np.maximum(counts, 1)[:, None, None])
     return canonical.astype(np.float32), index.astype(np.int64), rotation
@@ -107,7 +108,7 @@ def dictionary_error(grid: NDFGrid, tables, canonical, index, rotation, chunk: i
     num = den = 0.0
     for a, b in chunk_ranges(len(tables), chunk):
         t = grid.normalise(read_rows(tables, a, b, np.float64))
-        r = grid.rotate(canonical[index[a:b]], rotation[a:b])
+        r = rotate_rows(canonical[index[a:b]], rotation[a:b])
         num += float(((r - t) ** 2).sum())
         den += float((t ** 2).sum())
     return float(np.sqrt(num / den))

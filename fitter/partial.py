@@ -337,13 +337,17 @@ class PartialNDFFit:
         q, n = c.valid.shape
         tables, lobe, diffuse, previous = start.tables, start.lobe, start.diffuse, start.previous
         fres = fresnel_at_samples(c.cos_d, start.eta)                      # η is held
-        changes = []
+        changes, counts = [], start.counts
         for it in range(self.max_iter):
             sigma = ((np.ones((q, n)), np.ones((1, n))) if tables is None else
                      start.sigma if it == 0 and start.sigma is not None else c.sigma(tables))
             spec, y, p = _specular(c, diffuse, *sigma)
             e = p / fres                                                    # k_s D at the samples
-            lobe = self._prior(c, e, lobe, start.counts)
+            lobe = self._prior(c, e, lobe, counts)
+            if counts is None and c.base is not None and self.lobes == "auto":
+                # the refit: the count is chosen once, from σ of the completed tables
+                # (docs/fitting.md, "The refit holds η"), and held as the round moves σ
+                counts = lobe.counts
             tables, ks_y, prior_s = self._tabulate(c, e, lobe)
             tables = np.where(c.ok[:, None], tables, self._default[None])
             if previous is not None:

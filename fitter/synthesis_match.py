@@ -28,6 +28,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft
 
+from .rotation_kernels import rotation_sums
+
 #: Exponent of the shape features g = (D/c)^p (see the module docstring).
 FEATURE_POWER = 0.5
 #: Sub-bin rotation steps of the refinement: n_phi · SUBSTEPS angles in all.
@@ -142,7 +144,7 @@ class Turnable:
 
     def __init__(self, a):
         a = np.asarray(a)
-        self.n_phi = a.shape[-1]
+        self.a, self.n_phi = a, a.shape[-1]
         self.doubled = np.concatenate([a, a], axis=-1)
         self.windows = np.lib.stride_tricks.sliding_window_view(self.doubled, self.n_phi, axis=-1)
         self.counts = a.reshape(len(a), -1).sum(1) if a.dtype == bool else None
@@ -182,10 +184,6 @@ def rotate_masks(known, angle, rows=None):
     return _turn(known, whole, rows) & (_turn(known, whole + 1, rows) | (frac <= 0)[:, None, None])
 
 
-def _dot(u, v):
-    return np.einsum("pij,pij->p", u, v, dtype=np.float64)
-
-
 def refine_rotation(g_x, m_x, g_y, m_y, shift, min_overlap, min_gain,
                     substeps: int = SUBSTEPS, rows=None):
     """Sub-bin rotation search of P (target, example) pairs around integer ``shift``s.
@@ -202,23 +200,18 @@ def refine_rotation(g_x, m_x, g_y, m_y, shift, min_overlap, min_gain,
     sets with the P ``rows`` to take from them.
     """
     n_phi = g_x.shape[-1]
-    mx = m_x.astype(np.float32)
-    gy = {o: _turn(g_y, shift + o, rows) for o in (-1, 0, 1)}
-    my = {o: _turn(m_y, shift + o, rows) for o in (-1, 0, 1)}
     count_y = (m_y.counts[rows] if isinstance(m_y, Turnable)
                else m_y.reshape(len(m_y), -1).sum(1))
+    base_y, base_m = (g_y.a if isinstance(g_y, Turnable) else g_y), (m_y.a if isinstance(m_y, Turnable) else m_y)
+    rows = np.arange(len(shift)) if rows is None else np.asarray(rows)
+    sums = rotation_sums(g_x, np.asarray(m_x, bool), base_y, np.asarray(base_m, bool), rows,
+                         np.asarray(shift, np.int64))                      # (2, 7, P), one pass
     f = (np.arange(substeps, dtype=np.float64) / substeps)[:, None]        # (S, 1)
     best_d = np.full(len(shift), np.inf)
     best_a = np.zeros(len(shift))
     best_off = np.zeros(len(shift))
     cols = np.arange(len(shift))
-    for base in (-1, 0):
-        ya, yb = gy[base], gy[base + 1]
-        o = mx * (my[base] & my[base + 1])
-        gxo = g_x * o
-        n = o.reshape(len(o), -1).sum(1, dtype=np.float64)
-        sxx, caa, cbb = _dot(gxo, g_x), _dot(o * ya, ya), _dot(o * yb, yb)
-        cab, cxa, cxb = _dot(o * ya, yb), _dot(gxo, ya), _dot(gxo, yb)
+    for base, (n, sxx, caa, cbb, cab, cxa, cxb) in zip((-1, 0), sums):
         syy = (1 - f) ** 2 * caa + 2 * f * (1 - f) * cab + f * f * cbb
         sxy = (1 - f) * cxa + f * cxb
         d = _distance(n, sxx, syy, sxy, min_overlap, count_y, min_gain)

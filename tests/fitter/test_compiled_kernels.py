@@ -9,11 +9,12 @@ from scipy import ndimage
 from microfacet import ops
 from microfacet.grid import DEFAULT_GRID
 from microfacet.tables import SIGMA_GRID
-from fitter import baseline_kernels, order_kernels, splat_kernels, stencil_kernels
+from fitter import baseline_kernels, order_kernels, rotation_kernels, splat_kernels, stencil_kernels
 from fitter.diffuse import masked_quantile
 from fitter.prior import LobeFit, bin_features, slopes
 from fitter.sigma import SigmaLookup
 from fitter.splat import Splat, held_out_table_errors, observed_region, splat_and_fill
+from fitter.synthesis_match import shape_features
 from fitter.validation import sample_folds
 
 
@@ -213,3 +214,40 @@ def test_sigma_of_repeated_tables_is_that_of_their_distinct_rows():
     tables, rows = rng.random((7, DEFAULT_GRID.size)) ** 4, rng.integers(0, 7, 40)
     for a, b in zip(look(tables, rows=rows), look(tables[rows])):
         np.testing.assert_allclose(a, b, rtol=np.sqrt(DEFAULT_GRID.size) * np.finfo(np.float32).eps)
+
+
+def test_rotation_kernels_are_the_grids_rotation_and_add_at():
+    """The dictionary's turn of each table (fitter.dictionary) is NDFGrid.rotate to the
+    bit, whole-bin angles and negative ones included, and its sum over atoms np.add.at's."""
+    rng = np.random.default_rng(12)
+    g = DEFAULT_GRID
+    tables = rng.random((30, *g.shape)).astype(np.float32)
+    angle = rng.uniform(-7.0, 7.0, 30).astype(np.float32)
+    angle[:4] = np.arange(-1, 3) * 2 * np.pi / g.n_phi
+    for a in (angle, -angle.astype(np.float64)):
+        np.testing.assert_array_equal(rotation_kernels.rotate_rows(tables, a), g.rotate(tables, a))
+    index, rows = rng.integers(0, 5, 30), rng.random((30, *g.shape))
+    acc, expected = np.zeros((5, *g.shape)), np.zeros((5, *g.shape))
+    rotation_kernels.add_rows(acc, index, rows)
+    np.add.at(expected, index, rows)
+    np.testing.assert_array_equal(acc, expected)
+
+
+def test_rotation_sums_are_the_masked_dot_products_of_turned_examples():
+    """refine_rotation's seven sums per interval, one pass (fitter.rotation_kernels), against
+    the products of the examples turned by whole bins (np.roll), in float64."""
+    rng = np.random.default_rng(13)
+    g = DEFAULT_GRID
+    known_x, known_y = rng.random((20, *g.shape)) < 0.6, rng.random((6, *g.shape)) < 0.8
+    gx, _ = shape_features(rng.random((20, *g.shape)) ** 6, known_x)
+    gy, _ = shape_features(rng.random((6, *g.shape)) ** 6, known_y)
+    rows, shift = rng.integers(0, 6, 20), rng.integers(-150, 150, 20)
+    sums = rotation_kernels.rotation_sums(gx, known_x, gy, known_y, rows, shift)
+    for p in range(20):
+        for k, base in enumerate((-1, 0)):
+            ya, yb = (np.roll(gy[rows[p]], shift[p] + base + d, axis=-1).astype(np.float64) for d in (0, 1))
+            ma, mb = (np.roll(known_y[rows[p]], shift[p] + base + d, axis=-1) for d in (0, 1))
+            o, x = known_x[p] & ma & mb, gx[p].astype(np.float64)
+            expected = [o.sum(), (x * x)[o].sum(), (ya * ya)[o].sum(), (yb * yb)[o].sum(),
+                        (ya * yb)[o].sum(), (x * ya)[o].sum(), (x * yb)[o].sum()]
+            np.testing.assert_allclose(sums[k, :, p], expected, rtol=1e-12)
