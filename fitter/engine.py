@@ -47,6 +47,15 @@ class SchedulerUnreachable(RuntimeError):
 #: A worker's thread pools: one thread each (a worker fits one chunk at a time on one
 #: core, and the workers already use the cores); set before the worker imports numpy.
 _ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+#: A worker's malloc: one arena. A Dask worker runs its tasks in a thread of its own, and
+#: glibc gives such a thread an arena of 64 MB heaps: every block above that (a chunk's
+#: (N, 3072) tables are 100 MB) is then mapped from the kernel and unmapped on free, so
+#: its pages fault in again each iteration (a quarter of a worker's time in the kernel
+#: at 800², whatever fitter.heap sets). The main arena grows as one heap and keeps what
+#: is freed. glibc reads it when the process starts, so the nanny sets it before it
+#: spawns the worker (Dask's ``pre-spawn-environ``); workers started by hand need
+#: ``MALLOC_ARENA_MAX=1`` in their environment (docs/fitting.md).
+ONE_ARENA = {"MALLOC_ARENA_MAX": "1"}
 
 
 def resolve(task: str):
@@ -108,8 +117,12 @@ def make_client(jobs: int = 1, scheduler: str | None = None, *, timeout: str | N
         # memory_limit 0: no nanny pausing or killing a worker for its chunk's memory (the
         # chunk size sets it, as with one process); dashboard on a free port, not 8787,
         # so that two runs on one machine do not collide
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, memory_limit=0,
-                               dashboard_address=":0", env=_ONE_THREAD)
+        import dask
+
+        spawn_env = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **ONE_ARENA}
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env}):
+            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, memory_limit=0,
+                                   dashboard_address=":0", env=_ONE_THREAD)
         client = Client(cluster)
         client._fitter_cluster = cluster      # closed with the client (ChunkEngine.close)
     return client

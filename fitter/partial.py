@@ -55,6 +55,11 @@ from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
 
 #: η held during round 0 (a common dielectric).
 ETA_START = 1.5
+#: The refit's iteration (from 0) whose lobe counts (``lobes="auto"``) it holds after:
+#: its second, whose σ comes from the refit's own first tables. At its first, σ still
+#: comes from synthesis's completion, and the counts chosen there cost the demo's satin
+#: 0.05-0.08 dB under its held-out lights (docs/fitting.md, "The refit holds η").
+REFIT_COUNT_AT = 1
 
 
 class PartialNDFFit:
@@ -344,9 +349,9 @@ class PartialNDFFit:
             spec, y, p = _specular(c, diffuse, *sigma)
             e = p / fres                                                    # k_s D at the samples
             lobe = self._prior(c, e, lobe, counts)
-            if counts is None and c.base is not None and self.lobes == "auto":
-                # the refit: the count is chosen once, from σ of the completed tables
-                # (docs/fitting.md, "The refit holds η"), and held as the round moves σ
+            if counts is None and c.base is not None and self.lobes == "auto" and it == REFIT_COUNT_AT:
+                # the refit chooses the count once, from σ of its own tables, and holds it
+                # (docs/fitting.md, "The refit holds η")
                 counts = lobe.counts
             tables, ks_y, prior_s = self._tabulate(c, e, lobe)
             tables = np.where(c.ok[:, None], tables, self._default[None])

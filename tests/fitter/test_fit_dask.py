@@ -252,3 +252,23 @@ def test_workers_keep_freed_memory():
         assert not any(client.run(kept).values())
         assert client.submit(engine._task, "builtins:len", [1, 2], pure=False).result() == 2
         assert all(client.run(kept).values())
+
+
+def test_local_workers_start_with_one_malloc_arena():
+    """``-j N``'s workers are spawned with MALLOC_ARENA_MAX=1 (fitter.engine.ONE_ARENA): in
+    the environment the worker process started with (/proc/self/environ, which glibc
+    reads; set later, it would be ignored), not only in os.environ; and the setting does
+    not stay in this process's Dask configuration."""
+    def started_with():
+        with open("/proc/self/environ", "rb") as f:
+            return dict(v.split(b"=", 1) for v in f.read().split(b"\0") if b"=" in v).get(b"MALLOC_ARENA_MAX")
+
+    if not os.path.exists("/proc/self/environ"):
+        pytest.skip("no /proc (not Linux)")
+    before = dask.config.get("distributed.nanny.pre-spawn-environ")
+    client = engine.make_client(jobs=1)
+    try:
+        assert list(client.run(started_with).values()) == [b"1"]
+    finally:
+        engine.close_client(client)
+    assert dask.config.get("distributed.nanny.pre-spawn-environ") == before
