@@ -55,10 +55,10 @@ from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
 
 #: η held during round 0 (a common dielectric).
 ETA_START = 1.5
-#: The refit's iteration (from 0) whose lobe counts (``lobes="auto"``) it holds after:
-#: its second, whose σ comes from the refit's own first tables. At its first, σ still
-#: comes from synthesis's completion, and the counts chosen there cost the demo's satin
-#: 0.05-0.08 dB under its held-out lights (docs/fitting.md, "The refit holds η").
+#: The refit's iteration (from 0) whose lobe counts (``lobes="auto"``) it holds until it
+#: converges, when a fresh choice must keep them or the iteration goes on at the new ones:
+#: its second, whose σ comes from the refit's own first tables (docs/fitting.md, "The
+#: refit holds η").
 REFIT_COUNT_AT = 1
 
 
@@ -343,15 +343,16 @@ class PartialNDFFit:
         tables, lobe, diffuse, previous = start.tables, start.lobe, start.diffuse, start.previous
         fres = fresnel_at_samples(c.cos_d, start.eta)                      # η is held
         changes, counts = [], start.counts
+        # the refit holds the lobe counts it chose at REFIT_COUNT_AT until it converges, and
+        # stops only where a fresh choice then keeps them (docs/fitting.md, "The refit holds η")
+        holds = counts is None and c.base is not None and self.lobes == "auto"
         for it in range(self.max_iter):
             sigma = ((np.ones((q, n)), np.ones((1, n))) if tables is None else
                      start.sigma if it == 0 and start.sigma is not None else c.sigma(tables))
             spec, y, p = _specular(c, diffuse, *sigma)
             e = p / fres                                                    # k_s D at the samples
             lobe = self._prior(c, e, lobe, counts)
-            if counts is None and c.base is not None and self.lobes == "auto" and it == REFIT_COUNT_AT:
-                # the refit chooses the count once, from σ of its own tables, and holds it
-                # (docs/fitting.md, "The refit holds η")
+            if holds and it == REFIT_COUNT_AT:
                 counts = lobe.counts
             tables, ks_y, prior_s = self._tabulate(c, e, lobe)
             tables = np.where(c.ok[:, None], tables, self._default[None])
@@ -366,7 +367,12 @@ class PartialNDFFit:
                 diffuse = np.where(start.hold[:, None], diffuse,
                                    prior_diffuse(c.rho, c.valid, spec_y, chroma, self.dim_fraction))
             if changes and changes[-1] < self.tol:
-                break
+                if not (holds and counts is not None):
+                    break
+                fresh = self._prior(c, e)                     # both counts, cold, at this E
+                if np.array_equal(fresh.counts, counts):
+                    break
+                counts, lobe = fresh.counts, fresh            # iterate on at the new counts
         return Round(start, tables, diffuse, ks, lobe, sigma, p, e, prior_s, np.array(changes))
 
     def _store(self, sel, s: TexelSamples, c: ChunkInputs, r: Round):
