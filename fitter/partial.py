@@ -56,9 +56,7 @@ from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
 #: η held during round 0 (a common dielectric).
 ETA_START = 1.5
 #: The refit's iteration (from 0) whose lobe counts (``lobes="auto"``) it holds until it
-#: converges, when a fresh choice must keep them or the iteration goes on at the new ones:
-#: its second, whose σ comes from the refit's own first tables (docs/fitting.md, "The
-#: refit holds η").
+#: converges: its second, whose σ comes from its own first tables (docs/fitting.md).
 REFIT_COUNT_AT = 1
 
 
@@ -161,8 +159,7 @@ class PartialNDFFit:
         self.grid, self.max_iter, self.tol = grid, max_iter, tol
         self.diffuse_percentile, self.n_eta, self.chunk = diffuse_percentile, n_eta, chunk
         self.raster, self.close, self.init, self.eta = raster, close, init, eta
-        self.joint_texels = joint_texels
-        self.held_albedo = held_albedo
+        self.joint_texels, self.held_albedo = joint_texels, held_albedo
         self.min_samples, self.lobes = min_samples, lobes
         self.sweeps, self.warm_sweeps = sweeps, warm_sweeps
         self.dim_fraction, self.eta_rounds, self.diffuse = dim_fraction, eta_rounds, diffuse
@@ -202,18 +199,15 @@ class PartialNDFFit:
         n = samples.n_texels
         g = self.grid
         self.tables_ = np.empty((n, *g.shape), np.float32)
-        self.observed_ = np.zeros((n, *g.shape), bool)
-        self.sampled_ = np.zeros((n, *g.shape), bool)
+        self.observed_, self.sampled_ = np.zeros((n, *g.shape), bool), np.zeros((n, *g.shape), bool)
         self.ks_, self.albedo_ = np.zeros((n, 3)), np.zeros((n, 3))
         self.eta_, self.ok_ = np.zeros(n), np.zeros(n, bool)
         self.lobe_ = np.zeros((n, 2 if self.lobes == "auto" else self.lobes, 6))
         self.lobe_count_ = np.zeros(n, np.int64)
         self.residual_, self.parametric_, self.joint_ = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
-        self.eta_determined_ = np.zeros(n, bool)
+        self.eta_determined_, self.albedo_held_, self.followed_ = (np.zeros(n, bool) for _ in range(3))
         self.eta_misfit_ = np.zeros((n, self.n_eta if self.eta_misfit else 0))
         histories, self.phase_histories_ = [], []
-        self.albedo_held_ = np.zeros(n, bool)
-        self.followed_ = np.zeros(n, bool)
         per_texel = per_texel_options(self, n)
         starts = range(0, n, self.chunk)
         if self.progress:
