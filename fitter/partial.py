@@ -56,7 +56,8 @@ from .validation import JOINT, TABLE, held_out_choice, lobe_ratio, sample_folds
 #: η held during round 0 (a common dielectric).
 ETA_START = 1.5
 #: The refit's iteration (from 0) whose lobe counts (``lobes="auto"``) it holds until it
-#: converges: its second, whose σ comes from its own first tables (docs/fitting.md).
+#: converges, then stops only where a fresh choice keeps them: its second, whose σ comes
+#: from its own first tables (docs/fitting.md, "The refit holds η").
 REFIT_COUNT_AT = 1
 
 
@@ -205,7 +206,8 @@ class PartialNDFFit:
         self.lobe_ = np.zeros((n, 2 if self.lobes == "auto" else self.lobes, 6))
         self.lobe_count_ = np.zeros(n, np.int64)
         self.residual_, self.parametric_, self.joint_ = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
-        self.eta_determined_, self.albedo_held_, self.followed_ = (np.zeros(n, bool) for _ in range(3))
+        self.eta_determined_, self.albedo_held_ = np.zeros(n, bool), np.zeros(n, bool)
+        self.followed_ = np.zeros(n, bool)
         self.eta_misfit_ = np.zeros((n, self.n_eta if self.eta_misfit else 0))
         histories, self.phase_histories_ = [], []
         per_texel = per_texel_options(self, n)
@@ -268,12 +270,10 @@ class PartialNDFFit:
             slopes_t=np.ascontiguousarray(slopes_t), cos4_t=cos4,
             splat=splat, sigma=SigmaLookup(g, wi, wo),
             region=observed_region(g, h_t, valid, self.raster, self.close),
-            sampled=splat.touched(valid),
-            splat_disk=Splat.on_disk(h_t, FILL_RASTER),
+            sampled=splat.touched(valid), splat_disk=Splat.on_disk(h_t, FILL_RASTER),
             ok=valid.sum(0) >= self.min_samples,
             base=None if base_tables is None else self._normalised(base_tables, s.n_texels),
-            folds=sample_folds(valid.shape[0], s.camera),
-            joint=joint, joint_candidates=candidates)
+            folds=sample_folds(valid.shape[0], s.camera), joint=joint, joint_candidates=candidates)
 
     def _first_start(self, s: TexelSamples, c: ChunkInputs, texel: dict) -> Start:
         """Round 0: η = ETA_START (or the fixed one), σ from ``init`` or the completed
@@ -337,9 +337,7 @@ class PartialNDFFit:
         tables, lobe, diffuse, previous = start.tables, start.lobe, start.diffuse, start.previous
         fres = fresnel_at_samples(c.cos_d, start.eta)                      # η is held
         changes, counts = [], start.counts
-        # the refit holds the lobe counts it chose at REFIT_COUNT_AT until it converges, and
-        # stops only where a fresh choice then keeps them (docs/fitting.md, "The refit holds η")
-        holds = counts is None and c.base is not None and self.lobes == "auto"
+        holds = counts is None and c.base is not None and self.lobes == "auto"   # REFIT_COUNT_AT
         for it in range(self.max_iter):
             sigma = ((np.ones((q, n)), np.ones((1, n))) if tables is None else
                      start.sigma if it == 0 and start.sigma is not None else c.sigma(tables))
@@ -361,10 +359,8 @@ class PartialNDFFit:
                 diffuse = np.where(start.hold[:, None], diffuse,
                                    prior_diffuse(c.rho, c.valid, spec_y, chroma, self.dim_fraction))
             if changes and changes[-1] < self.tol:
-                if not (holds and counts is not None):
-                    break
-                fresh = self._prior(c, e)                     # both counts, cold, at this E
-                if np.array_equal(fresh.counts, counts):
+                fresh = self._prior(c, e) if holds and counts is not None else None   # both, cold
+                if fresh is None or np.array_equal(fresh.counts, counts):
                     break
                 counts, lobe = fresh.counts, fresh            # iterate on at the new counts
         return Round(start, tables, diffuse, ks, lobe, sigma, p, e, prior_s, np.array(changes))
